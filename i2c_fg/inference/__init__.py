@@ -1,0 +1,82 @@
+"""Moment-matching backends: moments of y = g(x) under x ~ N(m, P).
+
+Every backend implements one method,
+
+    moments(g, m, P) -> (mu_y [dy], S_y [dy, dy], C_xy [dx, dy])
+
+with g batched (g(points [N, dx]) -> [N, dy], called once per use). A factor
+turns these moments into a statistical linearisation
+
+    H = C_xy^T P^-1,   b = mu_y - H m,   Omega = S_y - H P H^T
+
+so that y = H x + b + N(0, Omega) reproduces the moments exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import numpy as np
+
+from ..factors.linear import LinearGaussian
+from ..gaussian import NotPositiveDefinite, NumericalError, psd_solve, symmetrize
+
+
+class MomentMatcher(Protocol):
+    """The protocol of inference backends."""
+
+    def moments(self, g: Callable[[np.ndarray], np.ndarray], m: np.ndarray,
+                P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+_REGISTRY: dict[str, Callable[[], MomentMatcher]] = {}
+
+
+def register(name: str, factory: Callable[[], MomentMatcher]) -> None:
+    """Make ``name`` select ``factory()`` wherever an inference backend is expected."""
+    _REGISTRY[name] = factory
+
+
+def resolve(inference: str | MomentMatcher) -> MomentMatcher:
+    """A backend from a registered name or any object with a ``moments`` method."""
+    if isinstance(inference, str):
+        if inference not in _REGISTRY:
+            raise ValueError(f"inference must be one of {sorted(_REGISTRY)} or a backend object, got {inference!r}")
+        return _REGISTRY[inference]()
+    if not callable(getattr(inference, "moments", None)):
+        raise ValueError(f"inference must be a name or an object with a moments(g, m, P) method, "
+                         f"got {type(inference).__name__}")
+    return inference
+
+
+def statistical_linearization(backend: MomentMatcher, g: Callable[[np.ndarray], np.ndarray], m: np.ndarray,
+                              P: np.ndarray, where: str = "factor") -> LinearGaussian:
+    """(H, b, Omega) of y = g(x) at N(m, P) from the backend's moments (see module docstring)."""
+    if backend is None:
+        raise ValueError(f"the {where} is nonlinear: choose an inference backend")
+    mu_y, S_y, C_xy = backend.moments(g, m, P)
+    if not (np.all(np.isfinite(mu_y)) and np.all(np.isfinite(S_y)) and np.all(np.isfinite(C_xy))):
+        raise NumericalError(f"non-finite moments in the {where}")
+    try:
+        HT = psd_solve(P, C_xy)
+    except NotPositiveDefinite:
+        raise NumericalError(f"the belief covariance at the {where} is not positive definite") from None
+    H = np.ascontiguousarray(HT.T)
+    Omega = symmetrize(S_y - H @ P @ HT)
+    return LinearGaussian(H, mu_y - H @ m, Omega)
+
+
+from .cubature import Cubature  # noqa: E402
+from .gauss_hermite import GaussHermite  # noqa: E402
+from .linearize import Linearize  # noqa: E402
+from .monte_carlo import MonteCarlo  # noqa: E402
+from .unscented import Unscented  # noqa: E402
+
+register("linearize", Linearize)
+register("cubature", Cubature)
+register("unscented", Unscented)
+register("gauss_hermite", GaussHermite)
+register("monte_carlo", MonteCarlo)
+
+__all__ = ["Cubature", "GaussHermite", "Linearize", "MomentMatcher", "MonteCarlo", "Unscented", "register",
+           "resolve", "statistical_linearization"]

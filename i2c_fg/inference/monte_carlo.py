@@ -1,0 +1,42 @@
+"""Monte Carlo moment matching with a fixed, seeded set of standard-normal samples.
+
+The same N unit samples (drawn once per dimension from ``seed``) are reused at
+every call, so an E-step is a deterministic function of its inputs
+(common random numbers) and results reproduce exactly given the seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from .quadrature import weighted_moments
+
+
+@lru_cache(maxsize=32)
+def monte_carlo_rule(d: int, samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    xi = np.random.default_rng(seed).standard_normal((samples, d))
+    w = np.full(samples, 1.0 / samples)
+    xi.setflags(write=False)
+    w.setflags(write=False)
+    return xi, w
+
+
+@dataclass(frozen=True)
+class MonteCarlo:
+    """Moments from ``samples`` seeded samples (weights 1/N, centred deviations)."""
+
+    samples: int = 1000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.samples, bool) or not isinstance(self.samples, (int, np.integer)) or self.samples < 2:
+            raise ValueError(f"MonteCarlo samples must be an integer >= 2, got {self.samples!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
+            raise ValueError(f"MonteCarlo seed must be an integer, got {self.seed!r}")
+
+    def moments(self, g, m, P):
+        xi, w = monte_carlo_rule(m.shape[0], int(self.samples), int(self.seed))
+        return weighted_moments(g, m, P, xi, w, w)

@@ -1,0 +1,60 @@
+"""Shared machinery of the point-set backends (cubature, unscented, Gauss-Hermite, Monte Carlo).
+
+A rule is a set of unit points xi_i [n, d] with mean weights w_m and covariance
+weights w_c. Under x ~ N(m, P) with P = L L^T the points are x_i = m + L xi_i, and
+
+    mu_y = sum_i w_m,i y_i,   S_y = sum_i w_c,i (y_i - mu_y)(y_i - mu_y)^T,
+    C_xy = sum_i w_c,i (x_i - m)(y_i - mu_y)^T,      y_i = g(x_i)  (one batched call)
+
+with centred deviations (never E[yy^T] - mu mu^T). Any square root L serves:
+the Cholesky factor when P is positive definite, otherwise the eigen-root
+V sqrt(Lambda) of a positive semi-definite P (exact, no jitter needed).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from scipy.linalg import lapack
+
+from ..gaussian import NumericalError
+
+#: Negative eigenvalues of a belief covariance down to this fraction of its
+#: largest are treated as round-off and clipped when P is not positive definite.
+PSD_CLIP_TOL = 1e-10
+
+
+def sqrt_cov(P: np.ndarray) -> np.ndarray:
+    """A square root L of P (L L^T = P): Cholesky, else the eigen-root of a PSD P."""
+    L, info = lapack.dpotrf(P, lower=1, clean=1)
+    if info == 0:
+        return L
+    lam, V = np.linalg.eigh(0.5 * (P + P.T))
+    scale = max(float(np.max(np.abs(lam), initial=0.0)), 1e-300)
+    if lam[0] < -PSD_CLIP_TOL * scale or not np.all(np.isfinite(lam)):
+        raise NumericalError(f"belief covariance is not positive semi-definite (min eigenvalue {lam[0]:.3g})")
+    return V * np.sqrt(np.clip(lam, 0.0, None))
+
+
+def evaluate(g: Callable[[np.ndarray], np.ndarray], X: np.ndarray) -> np.ndarray:
+    """g on a batch of points with a shape and finiteness check."""
+    Y = np.asarray(g(X), dtype=np.float64)
+    if Y.ndim != 2 or Y.shape[0] != X.shape[0]:
+        raise NumericalError(f"function returned shape {list(Y.shape)} for {X.shape[0]} points, "
+                             f"expected [{X.shape[0]}, dy]")
+    if not np.all(np.isfinite(Y)):
+        raise NumericalError(f"function returned non-finite values at {int(np.sum(~np.isfinite(Y).all(1)))} "
+                             f"of {X.shape[0]} points")
+    return Y
+
+
+def weighted_moments(g: Callable[[np.ndarray], np.ndarray], m: np.ndarray, P: np.ndarray, xi: np.ndarray,
+                     w_m: np.ndarray, w_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Moments of y = g(x), x ~ N(m, P), from unit points xi [n, d] and weights (module docstring)."""
+    dX = xi @ sqrt_cov(P).T
+    Y = evaluate(g, m + dX)
+    mu = w_m @ Y
+    dY = Y - mu
+    wdY = w_c[:, None] * dY
+    return mu, 0.5 * (dY.T @ wdY + wdY.T @ dY), dX.T @ wdY

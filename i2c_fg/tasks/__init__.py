@@ -1,0 +1,29 @@
+"""The paper's tasks, by name: ``i2c_fg.tasks.make("linear")``.
+
+Each entry builds a :class:`~i2c_fg.problem.Task` whose ``settings`` carry the
+solver settings recommended for it (used by :class:`~i2c_fg.I2C` for every
+argument it is not given).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from ..problem import Task
+from . import linear
+
+_REGISTRY: dict[str, Callable[..., Task]] = {
+    "linear": linear.make,
+}
+
+
+def names() -> list[str]:
+    """The registered task names."""
+    return sorted(_REGISTRY)
+
+
+def make(name: str, **overrides) -> Task:
+    """Build the task ``name``; keyword arguments override its parameters (see each module)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown task {name!r}; available: {', '.join(names())}")
+    return _REGISTRY[name](**overrides)
