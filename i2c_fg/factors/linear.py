@@ -50,7 +50,7 @@ def jacobian_factor(keys: Sequence[int], blocks: Sequence[np.ndarray], rhs: np.n
         lam[lam < CONSTRAINT_TOL * max(1.0, float(np.max(lam)))] = 0.0
         blocks = [V.T @ A for A in blocks]
         rhs = V.T @ rhs
-        model = gtsam.noiseModel.Constrained.MixedSigmas(np.sqrt(lam))
+        model = gtsam.noiseModel.Constrained.MixedSigmas(1000.0, np.sqrt(lam))  # mu: GTSAM default penalty
     args: list = []
     for key, A in zip(keys, blocks):
         args += [key, np.asarray(A, dtype=np.float64)]

@@ -1,0 +1,197 @@
+"""Independent references for the tests, written apart from the library code they check.
+
+Everything here works on plain arrays of one linear Gaussian problem
+
+    x_0 ~ N(m0, P0)
+    u_t = K_t x_t + k_t + eps_t,          eps_t ~ N(0, Spi_t)          (control prior)
+    x_{t+1} = A_t x_t + B_t u_t + c_t + eta_t,  eta_t ~ N(0, N_t)      (dynamics)
+    z*_t = [x_t; u_t] + xi_t,             xi_t ~ N(0, (alpha W_t)^-1)  (stage cost)
+    z*_T = x_T + xi_T,                    xi_T ~ N(0, (alpha W_T)^-1)  (terminal cost)
+
+and solves it densely, over the stacked vector v = [x_0, u_0, x_1, u_1, ..., x_T]:
+by the joint precision (every factor added as J^T Lambda J), and by the
+covariance form (v affine in the independent noises, then one conditioning on
+all pseudo-measurements), which also handles deterministic dynamics and gives
+the exact log p(z* | alpha).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+
+@dataclass
+class LinearProblem:
+    A: np.ndarray       # [T, dx, dx]
+    B: np.ndarray       # [T, dx, du]
+    c: np.ndarray       # [T, dx]
+    N: np.ndarray       # [T, dx, dx] process noise (may be 0)
+    m0: np.ndarray      # [dx]
+    P0: np.ndarray      # [dx, dx]
+    K: np.ndarray       # [T, du, dx]
+    k: np.ndarray       # [T, du]
+    Spi: np.ndarray     # [T, du, du]
+    z: np.ndarray       # [T, dx+du]
+    W: np.ndarray       # [T, dx+du, dx+du] (PSD)
+    zT: np.ndarray      # [dx]
+    WT: np.ndarray      # [dx, dx]
+    alpha: float
+
+    @property
+    def T(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def dx(self) -> int:
+        return self.A.shape[1]
+
+    @property
+    def du(self) -> int:
+        return self.B.shape[2]
+
+    def index(self, t: int) -> slice:
+        """Slice of tau_t (t < T) or x_T (t = T) in v."""
+        d = self.dx + self.du
+        return slice(t * d, t * d + (d if t < self.T else self.dx))
+
+    @property
+    def size(self) -> int:
+        return self.T * (self.dx + self.du) + self.dx
+
+
+class DensePosterior:
+    """Marginals read off a dense joint posterior of v."""
+
+    def __init__(self, problem: LinearProblem, mean: np.ndarray, cov: np.ndarray, log_likelihood: float = np.nan):
+        self.problem, self.v_mean, self.v_cov, self.log_likelihood = problem, mean, cov, log_likelihood
+
+    def tau(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        s = self.problem.index(t)
+        return self.v_mean[s], self.v_cov[s, s]
+
+    @property
+    def mean(self) -> np.ndarray:
+        return np.stack([self.tau(t)[0] for t in range(self.problem.T)])
+
+    @property
+    def cov(self) -> np.ndarray:
+        return np.stack([self.tau(t)[1] for t in range(self.problem.T)])
+
+    @property
+    def terminal(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.tau(self.problem.T)
+
+    def gains(self) -> tuple[np.ndarray, np.ndarray]:
+        """Conditional p(u_t | x_t) of the dense marginals: K_t = S_ux S_xx^-1, k_t."""
+        dx = self.problem.dx
+        Ks, ks = [], []
+        for t in range(self.problem.T):
+            m, S = self.tau(t)
+            K = np.linalg.solve(S[:dx, :dx], S[:dx, dx:]).T
+            Ks.append(K)
+            ks.append(m[dx:] - K @ m[:dx])
+        return np.array(Ks), np.array(ks)
+
+
+def dense_precision(p: LinearProblem) -> DensePosterior:
+    """Posterior from the joint precision (needs positive definite process noise)."""
+    n, dx, du = p.size, p.dx, p.du
+    Lam, eta = np.zeros((n, n)), np.zeros(n)
+
+    def add(rows: list[tuple[slice, np.ndarray]], e: np.ndarray, precision: np.ndarray) -> None:
+        J = np.zeros((e.shape[0], n))
+        for s, block in rows:
+            J[:, s] += block
+        Lam[:] += J.T @ precision @ J
+        eta[:] += J.T @ precision @ e
+
+    xs = lambda t: slice(p.index(t).start, p.index(t).start + dx)  # noqa: E731
+    us = lambda t: slice(p.index(t).start + dx, p.index(t).start + dx + du)  # noqa: E731
+    add([(xs(0), np.eye(dx))], p.m0, np.linalg.inv(p.P0))
+    for t in range(p.T):
+        add([(us(t), np.eye(du)), (xs(t), -p.K[t])], p.k[t], np.linalg.inv(p.Spi[t]))
+        add([(p.index(t), np.eye(dx + du))], p.z[t], p.alpha * p.W[t])
+        add([(xs(t + 1), np.eye(dx)), (xs(t), -p.A[t]), (us(t), -p.B[t])], p.c[t], np.linalg.inv(p.N[t]))
+    add([(xs(p.T), np.eye(dx))], p.zT, p.alpha * p.WT)
+    cov = np.linalg.inv(Lam)
+    return DensePosterior(p, cov @ eta, 0.5 * (cov + cov.T))
+
+
+def dense_covariance(p: LinearProblem) -> DensePosterior:
+    """Posterior by conditioning the prior of v on all pseudo-measurements at once.
+
+    v = M w + n with independent noises w = [x_0 - m0, eps_0, eta_0, eps_1, eta_1, ...];
+    the weights must be positive definite (the measurement noise (alpha W)^-1 exists).
+    """
+    T, dx, du = p.T, p.dx, p.du
+    d = dx + du
+    nw = dx + T * (du + dx)
+    M, offset = np.zeros((p.size, nw)), np.zeros(p.size)
+    Sw = np.zeros((nw, nw))
+    Sw[:dx, :dx] = p.P0
+    x_map, x_off = np.zeros((dx, nw)), p.m0.copy()
+    x_map[:, :dx] = np.eye(dx)
+    col = dx
+    for t in range(T):
+        u_map = p.K[t] @ x_map
+        u_map[:, col: col + du] += np.eye(du)
+        u_off = p.K[t] @ x_off + p.k[t]
+        Sw[col: col + du, col: col + du] = p.Spi[t]
+        col += du
+        s = p.index(t)
+        M[s.start: s.start + dx], offset[s.start: s.start + dx] = x_map, x_off
+        M[s.start + dx: s.stop], offset[s.start + dx: s.stop] = u_map, u_off
+        x_map = p.A[t] @ x_map + p.B[t] @ u_map
+        x_map[:, col: col + dx] += np.eye(dx)
+        x_off = p.A[t] @ x_off + p.B[t] @ u_off + p.c[t]
+        Sw[col: col + dx, col: col + dx] = p.N[t]
+        col += dx
+    sT = p.index(T)
+    M[sT], offset[sT] = x_map, x_off
+    prior_cov = M @ Sw @ M.T
+    z = np.concatenate([p.z.ravel(), p.zT])
+    R = scipy.linalg.block_diag(*[np.linalg.inv(p.alpha * W) for W in p.W], np.linalg.inv(p.alpha * p.WT))
+    # every variable is measured exactly once, in order: H is the identity on v
+    S = prior_cov + R
+    G = np.linalg.solve(S, prior_cov).T
+    innovation = z - offset
+    mean = offset + G @ innovation
+    cov = prior_cov - G @ S @ G.T
+    sign, logdet = np.linalg.slogdet(S)
+    assert sign > 0
+    log_lik = -0.5 * (innovation @ np.linalg.solve(S, innovation) + logdet + z.shape[0] * np.log(2 * np.pi))
+    return DensePosterior(p, mean, 0.5 * (cov + cov.T), float(log_lik))
+
+
+def dlqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Infinite-horizon discrete LQR from SciPy's DARE solver: (K with u = K x, P)."""
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    return K, P
+
+
+def random_spd(rng: np.random.Generator, n: int, scale: float = 1.0, floor: float = 0.1) -> np.ndarray:
+    """A random symmetric positive definite matrix with non-zero off-diagonals."""
+    G = rng.standard_normal((n, n))
+    return scale * (G @ G.T / n + floor * np.eye(n))
+
+
+def random_problem(rng: np.random.Generator, dx: int, du: int, T: int, noise: float | None,
+                   feedback_prior: bool = False, alpha: float = 0.7) -> LinearProblem:
+    """A random time-varying linear Gaussian problem; noise=None means deterministic dynamics."""
+    d = dx + du
+    A = np.stack([np.eye(dx) + 0.3 * rng.standard_normal((dx, dx)) / np.sqrt(dx) for _ in range(T)])
+    B = rng.standard_normal((T, dx, du))
+    c = 0.1 * rng.standard_normal((T, dx))
+    N = np.stack([random_spd(rng, dx, noise) for _ in range(T)]) if noise else np.zeros((T, dx, dx))
+    K = 0.2 * rng.standard_normal((T, du, dx)) if feedback_prior else np.zeros((T, du, dx))
+    return LinearProblem(
+        A=A, B=B, c=c, N=N,
+        m0=rng.standard_normal(dx), P0=random_spd(rng, dx, 0.5),
+        K=K, k=rng.standard_normal((T, du)), Spi=np.stack([random_spd(rng, du, 2.0) for _ in range(T)]),
+        z=rng.standard_normal((T, d)), W=np.stack([random_spd(rng, d) for _ in range(T)]),
+        zT=rng.standard_normal(dx), WT=random_spd(rng, dx, 3.0), alpha=alpha,
+    )

@@ -1,0 +1,123 @@
+"""The exact E-step against dense joint-Gaussian solves and GTSAM."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import U, X
+
+from i2c_fg.smoother import estep
+
+from conftest import to_graph  # noqa: E402
+from reference import dense_covariance, dense_precision, random_problem  # noqa: E402
+
+#: The recursions and the dense solves differ only by round-off on these well-conditioned problems.
+EXACT = 1e-9
+
+CASES = [(dx, du, noise, fb) for dx in (2, 4, 6) for du in (1, 2) for noise in (None, 0.05) for fb in (False, True)]
+
+
+def _ids(case):
+    dx, du, noise, fb = case
+    return f"dx{dx}-du{du}-{'noisy' if noise else 'deterministic'}-{'feedback' if fb else 'openloop'}"
+
+
+@pytest.mark.parametrize("case", CASES, ids=_ids)
+def test_rts_equals_dense_posterior(case):
+    dx, du, noise, fb = case
+    rng = np.random.default_rng(1000 * dx + 10 * du + (noise is not None) + 2 * fb)
+    p = random_problem(rng, dx, du, T=12, noise=noise, feedback_prior=fb, alpha=0.7)
+    post, _ = estep(to_graph(p), smoother="rts")
+    refs = [dense_covariance(p)] + ([dense_precision(p)] if noise else [])
+    for ref in refs:
+        np.testing.assert_allclose(post.mean, ref.mean, rtol=0, atol=EXACT)
+        np.testing.assert_allclose(post.cov, ref.cov, rtol=0, atol=EXACT)
+        np.testing.assert_allclose(post.terminal.mean, ref.terminal[0], rtol=0, atol=EXACT)
+        np.testing.assert_allclose(post.terminal.cov, ref.terminal[1], rtol=0, atol=EXACT)
+    # the innovations give the exact log marginal likelihood of the pseudo-measurements
+    assert post.log_likelihood == pytest.approx(refs[0].log_likelihood, rel=1e-10, abs=1e-9)
+
+
+def test_precision_and_covariance_references_agree():
+    """The two dense references are independent of each other: check them against each other."""
+    p = random_problem(np.random.default_rng(7), 3, 2, T=8, noise=0.1, feedback_prior=True)
+    a, b = dense_precision(p), dense_covariance(p)
+    np.testing.assert_allclose(a.v_mean, b.v_mean, atol=1e-10)
+    np.testing.assert_allclose(a.v_cov, b.v_cov, atol=1e-10)
+
+
+def test_expected_cost_matches_dense():
+    p = random_problem(np.random.default_rng(3), 4, 2, T=10, noise=0.05)
+    post, _ = estep(to_graph(p))
+    ref = dense_covariance(p)
+    expected = []
+    for t in range(p.T):
+        m, S = ref.tau(t)
+        e = p.z[t] - m
+        expected.append(e @ p.W[t] @ e + np.trace(p.W[t] @ S))
+    m, S = ref.terminal
+    e = p.zT - m
+    expected.append(e @ p.WT @ e + np.trace(p.WT @ S))
+    np.testing.assert_allclose(post.expected_cost, expected, rtol=1e-10)
+
+
+@pytest.mark.parametrize("noise", [None, 0.05], ids=["deterministic", "noisy"])
+@pytest.mark.parametrize("dx,du", [(2, 1), (4, 2), (6, 2)])
+def test_rts_equals_gtsam_backward_pass_and_gtsam_solvers(dx, du, noise):
+    rng = np.random.default_rng(50 + dx + du)
+    p = random_problem(rng, dx, du, T=15, noise=noise, feedback_prior=True)
+    graph = to_graph(p)
+    rts, _ = estep(graph, smoother="rts")
+    gt, _ = estep(graph, smoother="gtsam")
+    np.testing.assert_allclose(gt.mean, rts.mean, rtol=0, atol=EXACT)
+    np.testing.assert_allclose(gt.cov, rts.cov, rtol=0, atol=EXACT)
+    np.testing.assert_allclose(gt.terminal.cov, rts.terminal.cov, rtol=0, atol=EXACT)
+    np.testing.assert_allclose(gt.expected_cost, rts.expected_cost, rtol=1e-10)
+
+    # GTSAM's own solvers on the exported graph
+    factor_graph = graph.gaussian_factor_graph()
+    solution = factor_graph.optimize()
+    marginals = gtsam.Marginals(factor_graph, solution)
+    for t in range(p.T):
+        mean_t = np.concatenate([solution.at(X(t)), solution.at(U(t))])
+        np.testing.assert_allclose(rts.mean[t], mean_t, rtol=0, atol=EXACT)
+        joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(t), U(t)]))
+        cov_t = np.block([[joint.at(X(t), X(t)), joint.at(X(t), U(t))],
+                          [joint.at(U(t), X(t)), joint.at(U(t), U(t))]])
+        np.testing.assert_allclose(rts.cov[t], cov_t, rtol=0, atol=EXACT)
+    np.testing.assert_allclose(rts.terminal.mean, solution.at(X(p.T)), atol=EXACT)
+
+
+def test_gtsam_elimination_gives_the_posterior_controller():
+    """Eliminating u_t before x_t leaves R u + S x = d, so K = -R^-1 S and k = R^-1 d."""
+    p = random_problem(np.random.default_rng(11), 3, 2, T=10, noise=0.02)
+    graph = to_graph(p)
+    post, _ = estep(graph)
+    policy = post.policy()
+    bayes_net = graph.gaussian_factor_graph().eliminateSequential(graph.ordering())
+    for i in range(bayes_net.size()):
+        c = bayes_net.at(i)
+        keys = list(c.keys())
+        if gtsam.Symbol(keys[0]).chr() != ord("u"):
+            continue
+        t = gtsam.Symbol(keys[0]).index()
+        assert keys[1:] == [X(t)]
+        K = -np.linalg.solve(c.R(), c.S())
+        k = np.linalg.solve(c.R(), c.d())
+        np.testing.assert_allclose(K, policy.K[t], atol=1e-9)
+        np.testing.assert_allclose(k, policy.k[t], atol=1e-9)
+
+
+def test_singular_weights_are_whitened_not_inverted():
+    """A semi-definite Theta (no weight on some components) is exact too: compare with the precision form."""
+    rng = np.random.default_rng(5)
+    p = random_problem(rng, 3, 1, T=6, noise=0.1)
+    for t in range(p.T):
+        p.W[t][:, 0] = 0.0
+        p.W[t][0, :] = 0.0  # x_0-component unweighted
+    post, _ = estep(to_graph(p))
+    ref = dense_precision(p)
+    np.testing.assert_allclose(post.mean, ref.mean, atol=EXACT)
+    np.testing.assert_allclose(post.cov, ref.cov, atol=EXACT)
+    assert post.cost_rank == p.T * 3 + 3
