@@ -130,7 +130,16 @@ def _not_pd(what: str, M: np.ndarray, t: int) -> NumericalError:
 
 def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forward:
     """The forward sweep (steps 1-3 above). ``condition=False`` skips the cost and
-    terminal updates, giving the prior (simulated) beliefs of the control prior."""
+    terminal updates, giving the prior (simulated) beliefs of the control prior.
+
+    Overflow is not warned about but detected: a non-finite or indefinite
+    covariance raises NumericalError at its time step.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _forward(graph, backend, condition)
+
+
+def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     d = dx + du
     K, k, Sigma_pi = graph.control.K, graph.control.k, graph.control.cov
@@ -199,7 +208,7 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
         P = FC @ F.T + Od[t] + Sigma_eta[t]
         P = 0.5 * (P + P.T)
         L, info = lapack.dpotrf(P, lower=1, clean=1)
-        if info != 0:
+        if info != 0 or not math.isfinite(P.sum()):
             raise _not_pd("predicted state covariance", P, t + 1)
         pred_chol[t + 1] = L
     pred_mean[T], pred_cov[T] = m, P

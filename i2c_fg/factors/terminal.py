@@ -47,7 +47,8 @@ class TerminalFactor:
             return self.affine
         from ..inference import statistical_linearization
 
-        return statistical_linearization(backend, self.function(), mean, cov, f"terminal factor at t={self.horizon}")
+        return statistical_linearization(backend, self.function(), mean, cov, "terminal cost",
+                                         self.horizon)
 
     def expected_cost(self, mean: np.ndarray, cov: np.ndarray, backend) -> float:
         """E_q[C_T] under N(mean, cov) of x_T."""

@@ -50,21 +50,26 @@ def resolve(inference: str | MomentMatcher) -> MomentMatcher:
 
 
 def statistical_linearization(backend: MomentMatcher, g: Callable[[np.ndarray], np.ndarray], m: np.ndarray,
-                              P: np.ndarray, where: str = "factor") -> LinearGaussian:
-    """(H, b, Omega) of y = g(x) at N(m, P) from the backend's moments (see module docstring)."""
+                              P: np.ndarray, factor: str, t: int) -> LinearGaussian:
+    """(H, b, Omega) of y = g(x) at N(m, P) from the backend's moments (see module docstring).
+
+    factor and t name the factor for error messages.
+    """
     if backend is None:
-        raise ValueError(f"the {where} is nonlinear: choose an inference backend")
-    mu_y, S_y, C_xy = backend.moments(g, m, P)
+        raise ValueError(f"the {factor} factor is nonlinear: choose an inference backend")
+    try:
+        mu_y, S_y, C_xy = backend.moments(g, m, P)
+    except NumericalError as error:
+        raise NumericalError(f"{factor} factor: {error.detail}", time_step=t) from error
     if not (np.all(np.isfinite(mu_y)) and np.all(np.isfinite(S_y)) and np.all(np.isfinite(C_xy))):
-        raise NumericalError(f"non-finite moments in the {where}")
+        raise NumericalError(f"{factor} factor: non-finite moments", time_step=t)
     try:
         HT = psd_solve(P, C_xy)
     except NotPositiveDefinite:
-        raise NumericalError(f"the belief covariance at the {where} is not positive definite") from None
+        raise NumericalError(f"{factor} factor: the belief covariance is not positive definite", time_step=t) from None
     H = np.ascontiguousarray(HT.T)
     Omega = symmetrize(S_y - H @ P @ HT)
     return LinearGaussian(H, mu_y - H @ m, Omega)
-
 
 from .cubature import Cubature  # noqa: E402
 from .gauss_hermite import GaussHermite  # noqa: E402

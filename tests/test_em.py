@@ -1,0 +1,148 @@
+"""EM: alpha strategies, control-prior updates, likelihood monotonicity, failure reporting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import i2c_fg as i2c
+from i2c_fg.smoother import estep
+
+from conftest import to_graph, to_prior, to_task  # noqa: E402
+from reference import dense_covariance, random_problem  # noqa: E402
+
+
+def _expected_costs(p, ref):
+    costs = []
+    for t in range(p.T):
+        m, S = ref.tau(t)
+        e = p.z[t] - m
+        costs.append(e @ p.W[t] @ e + np.trace(p.W[t] @ S))
+    m, S = ref.terminal
+    e = p.zT - m
+    return costs + [e @ p.WT @ e + np.trace(p.WT @ S)]
+
+
+def test_closed_form_alpha_on_a_two_step_problem():
+    """alpha = (T dz + dzT) / (sum_t E[C_t] + E[C_T]), expectations from the dense posterior."""
+    p = random_problem(np.random.default_rng(2), 1, 1, T=2, noise=0.3, alpha=0.4)
+    post, _ = estep(to_graph(p))
+    costs = _expected_costs(p, dense_covariance(p))
+    assert i2c.closed_form_alpha(post) == pytest.approx((2 * 2 + 1) / sum(costs), rel=1e-12)
+
+
+def test_ratio_limited_alpha_respects_its_bounds():
+    p = random_problem(np.random.default_rng(4), 2, 1, T=5, noise=0.1, alpha=0.4)
+    post, _ = estep(to_graph(p))
+    free = i2c.closed_form_alpha(post)
+    for alpha in (1e-3, free, 1e3):
+        for lower, upper in ((0.99, 1.01), (0.5, 2.0), (1.0, 1.0)):
+            new = i2c.RatioLimitedAlpha(lower, upper).update(alpha, post)
+            assert lower * alpha * (1 - 1e-15) <= new <= upper * alpha * (1 + 1e-15)
+            assert new == pytest.approx(np.clip(free, lower * alpha, upper * alpha), rel=1e-14)
+    with pytest.raises(ValueError, match="lower <= 1 <= upper"):
+        i2c.RatioLimitedAlpha(1.1, 2.0)
+
+
+@pytest.mark.parametrize("noise", [None, 0.05], ids=["deterministic", "noisy"])
+def test_em_on_alpha_alone_never_decreases_the_exact_marginal_likelihood(noise):
+    p = random_problem(np.random.default_rng(8), 3, 1, T=10, noise=noise, alpha=0.01)
+    task = to_task(p)
+    result = i2c.I2C(task, alpha=0.01, alpha_update="closed_form", controller="prior",
+                     control_prior=to_prior(p)).fit(iterations=15)
+    lml = result.history.log_likelihood
+    assert np.all(np.diff(lml) >= -1e-9 * np.abs(lml[:-1])), np.diff(lml)
+    assert lml[-1] > lml[0] + 1.0  # it moved: alpha started far from its optimum
+    # and each recorded value is the exact log p(z* | alpha) of the dense reference
+    for alpha, value in zip(result.history.alpha[[0, 5, -1]], lml[[0, 5, -1]]):
+        p.alpha = alpha
+        assert value == pytest.approx(dense_covariance(p).log_likelihood, rel=1e-10)
+
+
+def test_fixed_alpha_stays_and_calibrated_alpha_is_set_from_the_prior_once():
+    task = i2c.tasks.make("linear", horizon=20)
+    prior = i2c.Gaussian(np.zeros(1), 4.0 * np.eye(1))
+    fixed = i2c.I2C(task, alpha=0.3, alpha_update="fixed", control_prior=prior).fit(iterations=4)
+    np.testing.assert_array_equal(fixed.history.alpha, 0.3)
+    calibrated = i2c.I2C(task, alpha=0.3, alpha_update="calibrated", control_prior=prior).fit(iterations=4)
+    alphas = calibrated.history.alpha
+    np.testing.assert_array_equal(alphas, alphas[0])
+    # the calibration is the closed form on the simulated prior: cost dims over the prior's expected cost
+    from i2c_fg.graph import ControlGraph
+    from i2c_fg.smoother import prior_marginals
+
+    graph = ControlGraph.from_task(task, i2c.LinearGaussianPolicy.open_loop(np.zeros(1), 4.0 * np.eye(1), 20, 2), 1.0)
+    simulated = prior_marginals(graph)
+    assert alphas[0] == pytest.approx(i2c.closed_form_alpha(simulated), rel=1e-12)
+    # and calibration from a given posterior
+    given = estep(graph)[0]
+    calib = i2c.I2C(task, alpha_update=i2c.CalibratedAlpha(given), control_prior=prior).fit(iterations=2)
+    assert calib.history.alpha[0] == pytest.approx(i2c.closed_form_alpha(given), rel=1e-12)
+
+
+def test_open_loop_controller_uses_the_posterior_u_marginal():
+    task = i2c.tasks.make("linear", horizon=15)
+    solver = i2c.I2C(task, alpha=1.0, alpha_update="fixed", controller="open_loop",
+                     control_prior=i2c.Gaussian(np.zeros(1), np.eye(1)))
+    result = solver.fit(iterations=1)
+    np.testing.assert_array_equal(result.prior.K, 0.0)
+    np.testing.assert_allclose(result.prior.k, result.posterior.action_mean)
+    np.testing.assert_allclose(result.prior.cov, result.posterior.action_cov)
+
+
+def test_history_and_early_stopping():
+    task = i2c.tasks.make("linear", horizon=20)
+    result = i2c.I2C(task, alpha=300.0, alpha_update="fixed", controller="feedback").fit(iterations=200, tol=1e-9)
+    h = result.history
+    assert 2 <= h.iterations < 200
+    assert h.alpha.shape == h.cost.shape == h.log_likelihood.shape == h.time.shape == (h.iterations,)
+    assert np.all(h.time > 0)
+    assert abs(h.cost[-1] - h.cost[-2]) <= 1e-9 * abs(h.cost[-2])
+    assert h.cost[-1] == pytest.approx(result.posterior.total_cost)
+
+
+def test_progress_prints_one_line_per_iteration(capsys):
+    i2c.I2C(i2c.tasks.make("linear", horizon=10)).fit(iterations=3, progress=True)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 3 and lines[-1].startswith("iter    3/3")
+
+
+def _exploding_task(bad_iteration_calls: int):
+    """A nonlinear task whose dynamics return NaN from a given call on."""
+    calls = {"n": 0}
+
+    def f(x, u):
+        calls["n"] += 1
+        out = x + 0.1 * np.concatenate([x[:, 1:], u], axis=1)
+        if calls["n"] > bad_iteration_calls:
+            out[:] = np.nan
+        return out
+
+    dyn = i2c.FunctionDynamics(f, 2, 1, noise_cov=1e-4 * np.eye(2))
+    cost = i2c.QuadraticCost(np.zeros(3), np.eye(3))
+    return i2c.Task(dyn, cost, i2c.Gaussian(np.ones(2), 1e-2 * np.eye(2)), horizon=10), calls
+
+
+def test_non_finite_dynamics_are_reported_with_iteration_and_time_step_and_best_result_kept():
+    # the Task probe is call 1; each E-step then makes 10 calls: fail at iteration 2 (0-based), step 3
+    task, calls = _exploding_task(bad_iteration_calls=1 + 2 * 10 + 3)
+    solver = i2c.I2C(task, inference="cubature", alpha=1.0, alpha_update="fixed")
+    with pytest.raises(i2c.NumericalError) as info:
+        solver.fit(iterations=5)
+    error = info.value
+    assert error.iteration == 2 and error.time_step == 3
+    assert "dynamics factor" in str(error) and "non-finite" in str(error)
+    assert "EM iteration 2" in str(error) and "time step 3" in str(error)
+    assert error.result is not None and error.result.history.iterations == 2
+
+
+def test_lost_definiteness_is_reported():
+    """A hugely unstable system overflows the covariance recursion: detected, not propagated."""
+    dyn = i2c.LinearDynamics(np.array([[1e90]]), np.array([[1.0]]))
+    cost = i2c.QuadraticCost(np.zeros(2), np.eye(2) * 1e-300)
+    task = i2c.Task(dyn, cost, i2c.Gaussian(np.ones(1), np.eye(1)), horizon=6)
+    with pytest.raises(i2c.NumericalError) as info:
+        i2c.I2C(task, alpha_update="fixed").fit(iterations=2)
+    # P_1 ~ 1e180, P_2 overflows
+    assert info.value.iteration == 0 and info.value.time_step == 2
+    assert "non-finite" in str(info.value)
