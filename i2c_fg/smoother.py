@@ -147,14 +147,17 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
     y_star = cost.measurement.target
     r = y_star.shape[1]
     noise_z = np.eye(r) / graph.alpha
-    Sigma_eta = dyn.noise
 
-    if cost.affine is not None:
+    # affine factors: everything that does not depend on the belief is formed once, vectorised
+    cost_affine, dyn_affine = cost.affine is not None, dyn.affine is not None
+    if cost_affine:
         Hc, bc, Oc = cost.affine
+        R_all, target_all = Oc + noise_z, y_star - bc
     else:
         Hc, bc, Oc = np.empty((T, r, d)), np.empty((T, r)), np.empty((T, r, r))
-    if dyn.affine is not None:
+    if dyn_affine:
         F_all, c_all, Od = dyn.affine
+        Q_all = Od + dyn.noise
     else:
         F_all, c_all, Od = np.empty((T, dx, d)), np.empty((T, dx)), np.empty((T, dx, dx))
 
@@ -163,11 +166,13 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
     pred_mean, pred_cov = np.empty((T + 1, dx)), np.empty((T + 1, dx, dx))
     pred_chol = np.empty((T + 1, dx, dx))
     cross = np.empty((T, dx, d))
+    innovation, innovation_chol = np.zeros((T, r)), np.zeros((T, r, r))
+    potrf, potrs = lapack.dpotrf, lapack.dpotrs
 
     m, P = graph.initial.prior.mean, graph.initial.prior.cov
-    log_lik = 0.0
     for t in range(T):
-        pred_mean[t], pred_cov[t] = m, P
+        pred_mean[t] = m
+        pred_cov[t] = P
         # 1. control prior: joint of tau_t
         mu, C = prior_mean[t], prior_cov[t]
         Kt = K[t]
@@ -180,64 +185,90 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
         C[dx:, dx:] = KP @ Kt.T + Sigma_pi[t]
         # 2. cost innovation
         if condition:
-            if cost.affine is None:
+            if cost_affine:
+                R, target = R_all[t], target_all[t]
+            else:
                 Hc[t], bc[t], Oc[t] = cost.linearize(t, mu, C, backend)
+                R, target = Oc[t] + noise_z, y_star[t] - bc[t]
             H = Hc[t]
             HC = H @ C
-            S = HC @ H.T + Oc[t] + noise_z
-            L, info = lapack.dpotrf(S, lower=1)
+            S = HC @ H.T + R
+            L, info = potrf(S, lower=1, clean=0)
             if info != 0:
                 raise _not_pd("cost innovation covariance", S, t)
-            v = y_star[t] - H @ mu - bc[t]
-            SiHC = lapack.dpotrs(L, HC, lower=1)[0]
-            Siv = lapack.dpotrs(L, v, lower=1)[0]
+            v = target - H @ mu
+            SiHC = potrs(L, HC, lower=1)[0]
             mu_C = mu + SiHC.T @ v
             C_C = C - HC.T @ SiHC
-            C_C = 0.5 * (C_C + C_C.T)
-            log_lik -= 0.5 * (v @ Siv + 2.0 * np.log(np.diag(L)).sum() + r * _LOG_2PI)
+            C_C += C_C.T
+            C_C *= 0.5
+            innovation[t] = v
+            innovation_chol[t] = L
         else:
             mu_C, C_C = mu, C
-        filt_mean[t], filt_cov[t] = mu_C, C_C
+        filt_mean[t] = mu_C
+        filt_cov[t] = C_C
         # 3. dynamics prediction
-        if dyn.affine is None:
+        if dyn_affine:
+            Q = Q_all[t]
+        else:
             F_all[t], c_all[t], Od[t] = dyn.linearize(t, mu_C, C_C, backend)
+            Q = Od[t] + dyn.noise[t]
         F = F_all[t]
         FC = F @ C_C
         cross[t] = FC
         m = F @ mu_C + c_all[t]
-        P = FC @ F.T + Od[t] + Sigma_eta[t]
-        P = 0.5 * (P + P.T)
-        L, info = lapack.dpotrf(P, lower=1, clean=1)
-        if info != 0 or not math.isfinite(P.sum()):
+        P = FC @ F.T + Q
+        P += P.T
+        P *= 0.5
+        L, info = potrf(P, lower=1, clean=1)
+        if info != 0:
             raise _not_pd("predicted state covariance", P, t + 1)
         pred_chol[t + 1] = L
     pred_mean[T], pred_cov[T] = m, P
     pred_chol[0] = np.linalg.cholesky(graph.initial.prior.cov)
+    _check_finite(("predicted state covariance", pred_cov), ("predicted mean", pred_mean),
+                  ("filtered mean", filt_mean))
 
+    log_lik = float("nan")
     terminal_lin = None
-    if condition and graph.terminal is not None:
-        terminal_lin = graph.terminal.linearize(m, P, backend)
-        H, b, Omega = terminal_lin
-        rT = b.shape[0]
-        HP = H @ P
-        S = HP @ H.T + Omega + np.eye(rT) / graph.alpha
-        L, info = lapack.dpotrf(S, lower=1)
-        if info != 0:
-            raise _not_pd("terminal innovation covariance", S, T)
-        v = graph.terminal.measurement.target[0] - H @ m - b
-        m = m + lapack.dpotrs(L, HP, lower=1)[0].T @ v
-        P = symmetrize(P - HP.T @ lapack.dpotrs(L, HP, lower=1)[0])
-        log_lik -= 0.5 * (v @ lapack.dpotrs(L, v, lower=1)[0] + 2.0 * np.log(np.diag(L)).sum() + rT * _LOG_2PI)
-
     if condition:
+        # log N(v_t; 0, S_t) of every innovation, from the stored Cholesky factors
+        w = np.linalg.solve(np.tril(innovation_chol), innovation[:, :, None])[:, :, 0]
+        log_det = 2.0 * np.log(np.diagonal(innovation_chol, axis1=1, axis2=2)).sum()
+        log_lik = -0.5 * (np.einsum("ti,ti->", w, w) + log_det + T * r * _LOG_2PI)
+        if graph.terminal is not None:
+            terminal_lin = graph.terminal.linearize(m, P, backend)
+            m, P, terminal_log_lik = _measurement_update(m, P, terminal_lin, graph.terminal.measurement.target[0],
+                                                         graph.alpha, T)
+            log_lik += terminal_log_lik
         log_lik += _likelihood_correction(graph)
-    for name, value in (("filtered mean", filt_mean), ("predicted mean", pred_mean)):
-        if not np.all(np.isfinite(value)):
-            bad = int(np.argmax(~np.all(np.isfinite(value.reshape(value.shape[0], -1)), axis=1)))
-            raise NumericalError(f"non-finite values in the {name}", time_step=bad)
     lin = Linearization(LinearGaussian(Hc, bc, Oc), LinearGaussian(F_all, c_all, Od), terminal_lin)
     return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, pred_chol, cross,
                    m, P, float(log_lik), lin)
+
+
+def _check_finite(*named: tuple[str, np.ndarray]) -> None:
+    for name, value in named:
+        finite = np.all(np.isfinite(value.reshape(value.shape[0], -1)), axis=1)
+        if not finite.all():
+            raise NumericalError(f"non-finite values in the {name}", time_step=int(np.argmin(finite)))
+
+
+def _measurement_update(m, P, lin: LinearGaussian, target, alpha: float, t: int):
+    """Condition N(m, P) on target = H x + b + N(0, Omega + I / alpha); also return log N(target)."""
+    H, b, Omega = lin
+    r = b.shape[0]
+    HP = H @ P
+    S = HP @ H.T + Omega + np.eye(r) / alpha
+    L, info = lapack.dpotrf(S, lower=1, clean=1)
+    if info != 0:
+        raise _not_pd("terminal innovation covariance", S, t)
+    v = target - H @ m - b
+    SiHP = lapack.dpotrs(L, HP, lower=1)[0]
+    w = solve_triangular(L, v, lower=True)
+    log_lik = -0.5 * (w @ w + 2.0 * np.log(np.diag(L)).sum() + r * _LOG_2PI)
+    return m + SiHP.T @ v, symmetrize(P - HP.T @ SiHP), log_lik
 
 
 def _likelihood_correction(graph: ControlGraph) -> float:
@@ -260,18 +291,30 @@ def _cost_rank(graph: ControlGraph) -> int:
 
 
 def rts(fwd: Forward) -> tuple[np.ndarray, np.ndarray]:
-    """The backward RTS sweep on tau: smoothed means [T, d] and covariances [T, d, d]."""
+    """The backward RTS sweep on tau: smoothed means [T, d] and covariances [T, d, d].
+
+    Nothing in the backward conditional tau_t | x_{t+1} = N(G_t x_{t+1} + g_t, Lambda_t),
+    G_t = J_t, g_t = mu_C,t - J_t m_{t+1}, Lambda_t = C_C,t - J_t P_{t+1} J_t^T, depends on the
+    smoothed beliefs, so it is formed for all t at once (J_t^T = P_{t+1}^-1 F C_C,t from the
+    stored Cholesky factors); the sequential sweep is then mean_t = G_t s_{t+1} + g_t,
+    cov_t = Lambda_t + G_t S_{t+1} G_t^T.
+    """
     T, dx = fwd.cross.shape[0], fwd.cross.shape[1]
+    L = fwd.predicted_chol[1:]
+    JT = np.linalg.solve(np.swapaxes(L, 1, 2), np.linalg.solve(L, fwd.cross))
+    G = np.swapaxes(JT, 1, 2)
+    g = fwd.filtered_mean - np.einsum("tdx,tx->td", G, fwd.predicted_mean[1:])
+    Lam = fwd.filtered_cov - G @ fwd.cross  # J P J^T = C_C F^T P^-1 F C_C = G (F C_C)
     mean, cov = np.empty_like(fwd.filtered_mean), np.empty_like(fwd.filtered_cov)
     s, S = fwd.terminal_mean, fwd.terminal_cov
     for t in range(T - 1, -1, -1):
-        JT = lapack.dpotrs(fwd.predicted_chol[t + 1], fwd.cross[t], lower=1)[0]  # J_t^T = P^-1 F C_C
-        mean_t = fwd.filtered_mean[t] + JT.T @ (s - fwd.predicted_mean[t + 1])
-        cov_t = fwd.filtered_cov[t] + JT.T @ (S - fwd.predicted_cov[t + 1]) @ JT
+        Gt = G[t]
+        mean_t = Gt @ s + g[t]
+        cov_t = Lam[t] + Gt @ S @ Gt.T
         mean[t] = mean_t
-        cov[t] = 0.5 * (cov_t + cov_t.T)
-        s, S = mean_t[:dx], cov[t, :dx, :dx]
-    return mean, cov
+        cov[t] = cov_t
+        s, S = mean_t[:dx], cov_t[:dx, :dx]
+    return mean, symmetrize(cov)
 
 
 def gtsam_marginals(graph: ControlGraph, lin: Linearization) -> tuple[np.ndarray, np.ndarray, Gaussian]:
