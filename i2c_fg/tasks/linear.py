@@ -9,8 +9,11 @@
 | 0 | x_1 | - |
 | 1 | x_2 | - |
 
-Action: u in R, unbounded. Horizon T = 60, x_0 ~ N([5, 5], 1e-6 I), deterministic
-dynamics by default (noise_cov adds process noise). Both eigenvalues of A are
+Action: u in R, unbounded. Horizon T = 60, x_0 ~ N([5, 5], 1e-12 I), deterministic
+dynamics by default (noise_cov adds process noise). The small initial covariance
+keeps the smoothed x_0 at the given start (with 1e-6 I the cost pulls it ~1 away,
+since the unstable system makes the value's curvature ~1e6); it does not affect
+the gains. Both eigenvalues of A are
 1.1, so the system is unstable; only x_1 is actuated and x_2 is driven through
 the coupling 0.1 x_1.
 
@@ -38,7 +41,7 @@ SETTINGS = {
 }
 
 
-def make(horizon: int = 60, noise_cov: np.ndarray | None = None, x0_cov: float = 1e-6) -> Task:
+def make(horizon: int = 60, noise_cov: np.ndarray | None = None, x0_cov: float = 1e-12) -> Task:
     """The linear task; noise_cov [2, 2] adds process noise (default deterministic)."""
     dynamics = LinearDynamics(A, B, c=GOAL - A @ GOAL, noise_cov=noise_cov)
     cost = QuadraticCost(

@@ -1,0 +1,77 @@
+"""Figures for notebooks, the CLI and benchmarks (the core never imports this module).
+
+Every function takes data (posteriors, histories, policies) and returns a
+matplotlib Figure; nothing here calls ``plt.show()``.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+
+def trajectory(posterior, dt: float = 1.0, state_names: Sequence[str] | None = None,
+               action_names: Sequence[str] | None = None, reference: tuple[np.ndarray, np.ndarray] | None = None,
+               reference_label: str = "LQR"):
+    """Smoothed state and action means with 2-sigma bands; optional reference trajectory (x [T+1, dx], u [T, du])."""
+    xm, xc = posterior.state_mean, posterior.state_cov
+    um, uc = posterior.action_mean, posterior.action_cov
+    dx, du = xm.shape[1], um.shape[1]
+    state_names = state_names or [f"x{i}" for i in range(dx)]
+    action_names = action_names or [f"u{i}" for i in range(du)]
+    fig, axes = plt.subplots(dx + du, 1, figsize=(7, 1.8 * (dx + du)), sharex=True, squeeze=False)
+    tx, tu = dt * np.arange(xm.shape[0]), dt * np.arange(um.shape[0])
+    series = [(tx, xm[:, i], np.sqrt(np.maximum(xc[:, i, i], 0)), state_names[i], i) for i in range(dx)]
+    series += [(tu, um[:, j], np.sqrt(np.maximum(uc[:, j, j], 0)), action_names[j], dx + j) for j in range(du)]
+    for time, mean, std, name, row in series:
+        ax = axes[row, 0]
+        ax.plot(time, mean, color="C0", label="i2c posterior")
+        ax.fill_between(time, mean - 2 * std, mean + 2 * std, color="C0", alpha=0.25, linewidth=0)
+        if reference is not None:
+            ref = reference[0][:, row] if row < dx else reference[1][:, row - dx]
+            ax.plot(time, ref, "--", color="C3", label=reference_label)
+        ax.set_ylabel(name)
+    axes[0, 0].legend(loc="best", fontsize=8)
+    axes[-1, 0].set_xlabel("time" if dt == 1.0 else "time [s]")
+    fig.tight_layout()
+    return fig
+
+
+def history(hist):
+    """Expected cost (log scale) and alpha per EM iteration."""
+    fig, (ax_cost, ax_alpha) = plt.subplots(1, 2, figsize=(9, 3))
+    it = np.arange(1, hist.iterations + 1)
+    ax_cost.semilogy(it, hist.cost)
+    ax_cost.set_xlabel("EM iteration")
+    ax_cost.set_ylabel("expected cost")
+    ax_alpha.semilogy(it, hist.alpha, color="C1")
+    ax_alpha.set_xlabel("EM iteration")
+    ax_alpha.set_ylabel("alpha (inverse temperature)")
+    fig.tight_layout()
+    return fig
+
+
+def gains(policy, reference=None, reference_label: str = "LQR", dt: float = 1.0):
+    """Every entry of the feedback gains K_t [T, du, dx] over time, with an optional reference [T, du, dx]."""
+    T, du, dx = policy.K.shape
+    fig, axes = plt.subplots(du, 1, figsize=(7, 2.4 * du), squeeze=False, sharex=True)
+    time = dt * np.arange(T)
+    for j in range(du):
+        ax = axes[j, 0]
+        for i in range(dx):
+            ax.plot(time, policy.K[:, j, i], color=f"C{i}", label=f"i2c K[{j},{i}]")
+            if reference is not None:
+                ax.plot(time, reference[:, j, i], "--", color=f"C{i}", alpha=0.8, label=f"{reference_label} K[{j},{i}]")
+        ax.set_ylabel(f"gain on u{j}")
+        ax.legend(fontsize=7, ncol=2)
+    axes[-1, 0].set_xlabel("time" if dt == 1.0 else "time [s]")
+    fig.tight_layout()
+    return fig
+
+
+def save(fig, path) -> None:
+    """Write a figure and release it."""
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
