@@ -75,3 +75,22 @@ def save(fig, path) -> None:
     """Write a figure and release it."""
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def curves(x, ys: dict, xlabel: str, ylabel: str, logy: bool = False, logx: bool = False, title: str | None = None,
+           styles: dict | None = None):
+    """Several labelled curves on one axis (ys: label -> values)."""
+    fig, ax = plt.subplots(figsize=(6.5, 3.2))
+    for label, y in ys.items():
+        ax.plot(x, y, (styles or {}).get(label, "-"), label=label)
+    if logy:
+        ax.set_yscale("log")
+    if logx:
+        ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -128,3 +128,15 @@ def test_feedback_em_with_fixed_alpha_converges_to_plain_lqr():
     # the posterior mean trajectory follows the LQR rollout from the same x0
     x_lqr, _ = plain.rollout(result.posterior.state_mean[0])
     np.testing.assert_allclose(result.posterior.state_mean, x_lqr, atol=1e-4)
+
+
+def test_smoothed_precision_is_forward_precision_plus_alpha_times_value():
+    """Lambda_{x_t|T} = Lambda_{x_t, forward} + alpha P_t: the backward message is the value function."""
+    p = random_problem(np.random.default_rng(21), 3, 2, T=15, noise=None, alpha=0.8)
+    graph = to_graph(p)
+    post, fwd = estep(graph)
+    lqr = i2c.task_lqr(to_task(p), control_prior=i2c.LinearGaussianPolicy(p.K, p.k, p.Spi), alpha=p.alpha)
+    Lam_post = np.linalg.inv(post.state_cov)
+    Lam_fwd = np.linalg.inv(fwd.predicted_cov)
+    # inverting covariances for the comparison costs digits: agreement is ~1e-10 relative here
+    np.testing.assert_allclose(Lam_post - Lam_fwd, p.alpha * lqr.P, rtol=1e-7, atol=1e-7)
