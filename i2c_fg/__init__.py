@@ -5,22 +5,23 @@
 """
 
 from . import inference, tasks
+from .evaluate import Evaluation, evaluate
 from .em import (CalibratedAlpha, ClosedFormAlpha, FixedAlpha, History, I2C, I2CResult, RatioLimitedAlpha,
                  closed_form_alpha)
 from .gaussian import Gaussian, NotPositiveDefinite, NumericalError
 from .graph import ControlGraph, Linearization
 from .inference import Cubature, GaussHermite, Linearize, MonteCarlo, Unscented
 from .lqr import LQRSolution, solve_lqr, task_lqr
-from .policy import LinearGaussianPolicy
+from .policy import ExpertPolicy, LinearGaussianPolicy
 from .problem import FunctionDynamics, LinearDynamics, QuadraticCost, Task
 from .smoother import Posterior, estep
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "CalibratedAlpha", "ClosedFormAlpha", "ControlGraph", "Cubature", "FixedAlpha", "FunctionDynamics",
+    "CalibratedAlpha", "ClosedFormAlpha", "Evaluation", "evaluate", "ControlGraph", "Cubature", "FixedAlpha", "FunctionDynamics",
     "GaussHermite", "Gaussian", "History", "I2C", "I2CResult", "LQRSolution", "LinearDynamics",
-    "LinearGaussianPolicy", "Linearization", "Linearize", "MonteCarlo", "NotPositiveDefinite", "NumericalError",
+    "ExpertPolicy", "LinearGaussianPolicy", "Linearization", "Linearize", "MonteCarlo", "NotPositiveDefinite", "NumericalError",
     "Posterior", "QuadraticCost", "RatioLimitedAlpha", "Task", "Unscented", "closed_form_alpha", "estep",
     "inference", "solve_lqr", "task_lqr", "tasks",
 ]

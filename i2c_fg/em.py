@@ -15,8 +15,10 @@ form maximises the expected log-likelihood sum_t E_q[log p(z*_t | tau_t, alpha)]
 
 Control priors for the next E-step (posterior policy iteration): "open_loop"
 keeps the posterior u-marginal N(mu_u,t, Sigma_uu,t), "feedback" the posterior
-conditional N(K_t x + k_t, Sigma_pi,t), "prior" keeps the user's prior (EM on
-alpha alone).
+conditional N(K_t x + k_t, Sigma_pi,t), "expert" the mixture of the two weighted by
+p_CL = exp(-d/2), d the Mahalanobis distance of the forward belief's mean to the
+posterior state marginal (moment-matched at that mean, see ExpertPolicy), and
+"prior" keeps the user's prior (EM on alpha alone).
 """
 
 from __future__ import annotations
@@ -125,22 +127,11 @@ ALPHA_UPDATES: dict[str, Callable[[], AlphaUpdate]] = {
 }
 
 
-def _open_loop(posterior: Posterior, prior: LinearGaussianPolicy) -> LinearGaussianPolicy:
-    return LinearGaussianPolicy.open_loop(posterior.action_mean, posterior.action_cov, prior.horizon, prior.dim_x)
-
-
-def _feedback(posterior: Posterior, prior: LinearGaussianPolicy) -> LinearGaussianPolicy:
-    return posterior.policy()
-
-
-def _keep(posterior: Posterior, prior: LinearGaussianPolicy) -> LinearGaussianPolicy:
-    return prior
-
-
-CONTROLLERS: dict[str, Callable[[Posterior, LinearGaussianPolicy], LinearGaussianPolicy]] = {
-    "open_loop": _open_loop,
-    "feedback": _feedback,
-    "prior": _keep,
+CONTROLLERS: dict[str, Callable[[Posterior, object], object]] = {
+    "open_loop": lambda posterior, prior: posterior.open_loop_policy(),
+    "feedback": lambda posterior, prior: posterior.policy(),
+    "expert": lambda posterior, prior: posterior.expert_policy(),
+    "prior": lambda posterior, prior: prior,
 }
 
 

@@ -78,11 +78,96 @@ class LinearGaussianPolicy:
     def dim_x(self) -> int:
         return self.K.shape[2]
 
+    def gaussian_prior(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As a control prior: the time-stacked (K, k, cov), the same for every belief."""
+        return self.K, self.k, self.cov
+
     def __call__(self, t: int, x: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """The action at time t for x [dx] or a batch [N, dx]: the mean, or a sample when rng is given."""
         x = np.asarray(x, dtype=np.float64)
         u = x @ self.K[t].T + self.k[t]
         if rng is not None:
-            L = np.linalg.cholesky(self.cov[t])
-            u = u + rng.standard_normal(u.shape) @ L.T
+            u = u + rng.standard_normal(u.shape) @ np.linalg.cholesky(self.cov[t]).T
         return u
+
+
+@dataclass(frozen=True)
+class ExpertPolicy:
+    """The expert controller: closed loop where the plan is trusted, open loop elsewhere.
+
+        pi_t(u | x) = p_CL(x) N(u; K_t x + k_t, Sigma_pi,t) + (1 - p_CL(x)) N(u; mu_u,t, Sigma_u,t)
+        p_CL(x) = exp(-d(x) / 2),   d(x) = (x - mu_x,t)^T Sigma_x,t^-1 (x - mu_x,t)
+
+    with (mu_x, Sigma_x) the planned state marginal; for two degrees of freedom
+    exp(-d/2) is the chi-square tail probability of the distance.
+
+    closed_loop: the posterior conditional; open_loop: the posterior u-marginals
+    (K = 0); state_mean [T, dx], state_cov [T, dx, dx] (positive definite).
+    """
+
+    closed_loop: LinearGaussianPolicy
+    open_loop: LinearGaussianPolicy
+    state_mean: np.ndarray
+    state_cov: np.ndarray
+
+    def __post_init__(self) -> None:
+        T, dx = self.closed_loop.horizon, self.closed_loop.dim_x
+        mean = _checks.stacked("state_mean", self.state_mean, (dx,), T)
+        cov = _checks.stacked("state_cov", self.state_cov, (dx, dx), T)
+        try:
+            chol = np.linalg.cholesky(cov)
+        except np.linalg.LinAlgError:
+            raise ValueError("state_cov must be symmetric positive definite") from None
+        object.__setattr__(self, "state_mean", np.ascontiguousarray(mean))
+        object.__setattr__(self, "state_cov", np.ascontiguousarray(cov))
+        object.__setattr__(self, "_chol", chol)
+
+    @property
+    def horizon(self) -> int:
+        return self.closed_loop.horizon
+
+    @property
+    def dim_x(self) -> int:
+        return self.closed_loop.dim_x
+
+    @property
+    def dim_u(self) -> int:
+        return self.closed_loop.dim_u
+
+    def weight(self, t: int, x: np.ndarray) -> np.ndarray:
+        """p_CL for x [dx] (a float) or a batch [N, dx] (-> [N])."""
+        x = np.asarray(x, dtype=np.float64)
+        delta = np.atleast_2d(x) - self.state_mean[t]
+        w = np.linalg.solve(self._chol[t], delta.T)
+        p = np.exp(-0.5 * np.einsum("in,in->n", w, w))
+        return p if x.ndim == 2 else float(p[0])
+
+    def gaussian_prior(self) -> None:
+        """Belief-dependent: the E-step forms the Gaussian at each forward mean (gaussian_at)."""
+        return None
+
+    def gaussian_at(self, t: int, m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The mixture moment-matched as u = K x + k + N(0, Sigma) with p_CL fixed at p_CL(m):
+
+            K = p K_t,  k = p k_t + (1 - p) mu_u,t,
+            Sigma = p Sigma_pi + (1 - p) Sigma_u + p (1 - p) delta delta^T,  delta = K_t m + k_t - mu_u,t
+        """
+        p = self.weight(t, m)
+        K, k, S_cl = self.closed_loop.K[t], self.closed_loop.k[t], self.closed_loop.cov[t]
+        mu_u, S_ol = self.open_loop.k[t], self.open_loop.cov[t]
+        delta = K @ m + k - mu_u
+        cov = p * S_cl + (1.0 - p) * S_ol + p * (1.0 - p) * np.outer(delta, delta)
+        return p * K, p * k + (1.0 - p) * mu_u, cov
+
+    def __call__(self, t: int, x: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The mixture's mean action at time t for x [dx] or [N, dx], or a sample from the mixture with rng."""
+        x = np.asarray(x, dtype=np.float64)
+        p = np.atleast_1d(self.weight(t, x))[:, None]
+        closed = self.closed_loop(t, x, rng)
+        opened = self.open_loop(t, x, rng)
+        if rng is None:
+            u = p * np.atleast_2d(closed) + (1.0 - p) * np.atleast_2d(opened)
+        else:
+            pick = rng.random(p.shape) < p
+            u = np.where(pick, np.atleast_2d(closed), np.atleast_2d(opened))
+        return u if x.ndim == 2 else u[0]

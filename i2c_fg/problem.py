@@ -238,7 +238,10 @@ class Task:
     dynamics: LinearDynamics or FunctionDynamics; cost: QuadraticCost;
     x0: Gaussian initial state (covariance positive definite); horizon: T >= 1;
     name: for display; settings: recommended solver settings (keyword arguments
-    of :class:`~i2c_fg.I2C` and ``iterations`` of its ``fit``), used when not given.
+    of :class:`~i2c_fg.I2C` and ``iterations`` of its ``fit``), used when not given;
+    action_limits: (low [du], high [du]) that the dynamics saturate the applied
+    action to (the cost sees the commanded action), or None; dt: the time step in
+    seconds (for plots; 1.0 for discrete-time tasks).
     """
 
     dynamics: LinearDynamics | FunctionDynamics
@@ -247,9 +250,19 @@ class Task:
     horizon: int
     name: str = field(default="task", compare=False)
     settings: Mapping[str, Any] = field(default_factory=dict, compare=False)
+    action_limits: tuple[Array, Array] | None = None
+    dt: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
+        object.__setattr__(self, "dt", _checks.positive_float("dt", self.dt))
+        if self.action_limits is not None:
+            low, high = self.action_limits
+            low = _checks.vector("action_limits low", low, self.dynamics.dim_u)
+            high = _checks.vector("action_limits high", high, self.dynamics.dim_u)
+            if np.any(low >= high):
+                raise ValueError(f"action_limits must have low < high, got low={low}, high={high}")
+            object.__setattr__(self, "action_limits", (low, high))
         T = _checks.positive_int("horizon", self.horizon)
         object.__setattr__(self, "horizon", T)
         if not isinstance(self.x0, Gaussian):

@@ -38,7 +38,7 @@ from scipy.linalg import lapack, solve_triangular
 from .factors import LinearGaussian
 from .gaussian import Gaussian, NumericalError, symmetrize
 from .graph import ControlGraph, Linearization
-from .policy import LinearGaussianPolicy
+from .policy import ExpertPolicy, LinearGaussianPolicy
 
 _LOG_2PI = math.log(2.0 * math.pi)
 SMOOTHERS = ("rts", "gtsam")
@@ -95,6 +95,17 @@ class Posterior(NamedTuple):
         """The posterior controller p(u_t | x_t): K_t = Sigma_ux Sigma_xx^-1, k_t, Sigma_pi,t."""
         return LinearGaussianPolicy.from_joint(self.mean, self.cov, self.dim_x)
 
+    def open_loop_policy(self) -> LinearGaussianPolicy:
+        """The posterior u-marginals N(mu_u,t, Sigma_uu,t), ignoring the state."""
+        T = self.mean.shape[0]
+        return LinearGaussianPolicy.open_loop(self.action_mean, self.action_cov, T, self.dim_x)
+
+    def expert_policy(self) -> ExpertPolicy:
+        """The expert mixture of the posterior controller and the u-marginals, weighted by
+        the plausibility of x under the smoothed state marginals."""
+        dx = self.dim_x
+        return ExpertPolicy(self.policy(), self.open_loop_policy(), self.mean[:, :dx], self.cov[:, :dx, :dx])
+
 
 class Forward(NamedTuple):
     """The forward sweep's messages (time first); internal to the E-step, but returned for study.
@@ -142,7 +153,12 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
 def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     d = dx + du
-    K, k, Sigma_pi = graph.control.K, graph.control.k, graph.control.cov
+    control = graph.control
+    control_affine = control.affine is not None
+    if control_affine:
+        K, k, Sigma_pi = control.affine
+    else:
+        K, k, Sigma_pi = np.empty((T, du, dx)), np.empty((T, du)), np.empty((T, du, du))
     cost, dyn = graph.cost, graph.dynamics
     y_star = cost.measurement.target
     r = y_star.shape[1]
@@ -174,6 +190,8 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
         pred_mean[t] = m
         pred_cov[t] = P
         # 1. control prior: joint of tau_t
+        if not control_affine:
+            K[t], k[t], Sigma_pi[t] = control.linearize(t, m)
         mu, C = prior_mean[t], prior_cov[t]
         Kt = K[t]
         KP = Kt @ P
@@ -243,7 +261,8 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
                                                          graph.alpha, T)
             log_lik += terminal_log_lik
         log_lik += _likelihood_correction(graph)
-    lin = Linearization(LinearGaussian(Hc, bc, Oc), LinearGaussian(F_all, c_all, Od), terminal_lin)
+    lin = Linearization(LinearGaussian(K, k, Sigma_pi), LinearGaussian(Hc, bc, Oc), LinearGaussian(F_all, c_all, Od),
+                        terminal_lin)
     return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, pred_chol, cross,
                    m, P, float(log_lik), lin)
 

@@ -195,3 +195,54 @@ def random_problem(rng: np.random.Generator, dx: int, du: int, T: int, noise: fl
         z=rng.standard_normal((T, d)), W=np.stack([random_spd(rng, d) for _ in range(T)]),
         zT=rng.standard_normal(dx), WT=random_spd(rng, dx, 3.0), alpha=alpha,
     )
+
+
+# --- the paper's 2-D moment-matching example ------------------------------------------------
+
+def paper_example_belief() -> tuple[np.ndarray, np.ndarray]:
+    """x ~ N(0, R(pi/4) diag(0.5, 0.05) R(pi/4)^T)."""
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    R = np.array([[c, -s], [s, c]])
+    return np.zeros(2), R @ np.diag([0.5, 0.05]) @ R.T
+
+
+def paper_example_function(x: np.ndarray) -> np.ndarray:
+    """g(x) = [sin(1.5 x_2 + 1) + 0.1 x_1, cos(1.5 x_2 + 1) + 0.1 x_1] for a batch [N, 2]."""
+    phase = 1.5 * x[:, 1] + 1.0
+    return np.stack([np.sin(phase) + 0.1 * x[:, 0], np.cos(phase) + 0.1 * x[:, 0]], axis=1)
+
+
+def paper_example_exact(m: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact moments of paper_example_function under N(m, P).
+
+    With theta = 1.5 x_2 + 1 ~ N(mu, v): E[exp(i k theta)] = exp(i k mu - k^2 v / 2), which gives
+    E[sin], E[cos] and their second moments; covariances with x follow from Stein's lemma,
+    Cov(x, f(x_2)) = P[:, 1] E[f'(x_2)].
+    """
+    a = 1.5
+    mu, v = a * m[1] + 1.0, a * a * P[1, 1]
+    Es, Ec = np.sin(mu) * np.exp(-v / 2), np.cos(mu) * np.exp(-v / 2)
+    E2c = np.cos(2 * mu) * np.exp(-2 * v)
+    E2s = np.sin(2 * mu) * np.exp(-2 * v)
+    var_s, var_c = 0.5 * (1 - E2c) - Es**2, 0.5 * (1 + E2c) - Ec**2
+    cov_sc = 0.5 * E2s - Es * Ec
+    cov_x_s, cov_x_c = P[:, 1] * a * Ec, -P[:, 1] * a * Es   # Cov(x, sin), Cov(x, cos)
+    mean = np.array([Es + 0.1 * m[0], Ec + 0.1 * m[0]])
+    cov = np.array([
+        [var_s + 0.2 * cov_x_s[0] + 0.01 * P[0, 0], cov_sc + 0.1 * (cov_x_c[0] + cov_x_s[0]) + 0.01 * P[0, 0]],
+        [0.0, var_c + 0.2 * cov_x_c[0] + 0.01 * P[0, 0]],
+    ])
+    cov[1, 0] = cov[0, 1]
+    cross = np.stack([cov_x_s + 0.1 * P[:, 0], cov_x_c + 0.1 * P[:, 0]], axis=1)
+    return mean, cov, cross
+
+
+def monte_carlo_moments(g, m: np.ndarray, P: np.ndarray, samples: int, seed: int):
+    """Plain (not standardised) Monte Carlo moments, in chunks to bound memory."""
+    rng = np.random.default_rng(seed)
+    L = np.linalg.cholesky(P)
+    xs = m + rng.standard_normal((samples, m.shape[0])) @ L.T
+    ys = g(xs)
+    mean = ys.mean(0)
+    dy, dx = ys - mean, xs - xs.mean(0)
+    return mean, dy.T @ dy / (samples - 1), dx.T @ dy / (samples - 1)

@@ -3,6 +3,12 @@
 The same N unit samples (drawn once per dimension from ``seed``) are reused at
 every call, so an E-step is a deterministic function of its inputs
 (common random numbers) and results reproduce exactly given the seed.
+
+The unit samples are standardised (moment-matched): shifted to sample mean 0
+and whitened to sample covariance I. Then the samples x_i = m + L xi_i have
+exactly the belief's mean and covariance, so Monte Carlo is exact for affine
+functions like the other backends, and its error on nonlinear ones comes from
+the higher moments only.
 """
 
 from __future__ import annotations
@@ -17,7 +23,12 @@ from .quadrature import weighted_moments
 
 @lru_cache(maxsize=32)
 def monte_carlo_rule(d: int, samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    if samples <= d:
+        raise ValueError(f"MonteCarlo needs more samples than dimensions to standardise them, got {samples} <= {d}")
     xi = np.random.default_rng(seed).standard_normal((samples, d))
+    xi -= xi.mean(axis=0)
+    L = np.linalg.cholesky(xi.T @ xi / samples)
+    xi = np.linalg.solve(L, xi.T).T
     w = np.full(samples, 1.0 / samples)
     xi.setflags(write=False)
     w.setflags(write=False)

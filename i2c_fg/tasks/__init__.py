@@ -10,10 +10,11 @@ from __future__ import annotations
 from typing import Callable
 
 from ..problem import Task
-from . import linear
+from . import linear, pendulum
 
 _REGISTRY: dict[str, Callable[..., Task]] = {
     "linear": linear.make,
+    "pendulum": pendulum.make,
 }
 
 

@@ -1,0 +1,58 @@
+"""Seeded rollouts of a policy under process noise, and their cost percentiles.
+
+Rollout i draws its initial state x_0 ~ N(m_0, P_0) and its process noise
+eta_t ~ N(0, Sigma_eta) from its own stream ``numpy.random.default_rng([seed, i])``,
+so each rollout is the same whatever the number or order of the others. The
+policy's mean action is applied (the dynamics saturate it where the task has
+limits); costs are in the paper's units (no 1/2) and penalise the commanded action.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from . import _checks
+
+
+class Evaluation(NamedTuple):
+    """costs [N] (total cost per rollout), states [N, T+1, dx], actions [N, T, du]."""
+
+    costs: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+
+    def percentile(self, q: float) -> float:
+        return float(np.percentile(self.costs, q))
+
+    @property
+    def percentiles(self) -> dict[int, float]:
+        """The 10th, 50th and 90th cost percentiles."""
+        return {q: self.percentile(q) for q in (10, 50, 90)}
+
+
+def _root(cov: np.ndarray) -> np.ndarray:
+    w, V = np.linalg.eigh(cov)
+    return V * np.sqrt(np.clip(w, 0.0, None))
+
+
+def evaluate(task, policy, rollouts: int = 100, seed: int = 0, noise: bool = True) -> Evaluation:
+    """Simulate ``rollouts`` closed-loop rollouts of ``policy`` (any callable policy(t, x [N, dx]) -> [N, du])
+    on the task's model; ``noise=False`` removes the process noise (x_0 is still sampled)."""
+    N = _checks.positive_int("rollouts", rollouts)
+    T, dx, du = task.horizon, task.dim_x, task.dim_u
+    x0_root = _root(task.x0.cov)
+    noise_cov = np.broadcast_to(task.dynamics.noise(T), (T, dx, dx))
+    roots = np.stack([_root(c) for c in noise_cov]) if noise else np.zeros((T, dx, dx))
+    x = np.empty((N, T + 1, dx))
+    u = np.empty((N, T, du))
+    eta = np.empty((N, T, dx))
+    for i in range(N):
+        rng = np.random.default_rng([seed, i])
+        x[i, 0] = task.x0.mean + x0_root @ rng.standard_normal(dx)
+        eta[i] = np.einsum("tij,tj->ti", roots, rng.standard_normal((T, dx)))
+    for t in range(T):
+        u[:, t] = policy(t, x[:, t])
+        x[:, t + 1] = task.dynamics(x[:, t], u[:, t], t) + eta[:, t]
+    return Evaluation(task.trajectory_cost(x, u).sum(axis=1), x, u)

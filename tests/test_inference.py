@@ -1,0 +1,215 @@
+"""Moment-matching backends: exactness on polynomials, accuracy against Monte Carlo and exact moments."""
+
+from __future__ import annotations
+
+import warnings
+from math import prod
+
+import numpy as np
+import pytest
+
+import i2c_fg as i2c
+from i2c_fg.inference import resolve, statistical_linearization
+from i2c_fg.inference.unscented import unscented_rule
+
+from reference import monte_carlo_moments, paper_example_belief, paper_example_exact, paper_example_function  # noqa
+
+#: Quadrature rules that are exact for a given polynomial reproduce its moments to round-off.
+QUAD = 1e-12
+
+
+def _belief(d=2, seed=0):
+    rng = np.random.default_rng(seed)
+    G = rng.standard_normal((d, d))
+    return rng.standard_normal(d), G @ G.T / d + 0.2 * np.eye(d)
+
+
+def test_cubature_is_exact_for_polynomials_up_to_degree_3():
+    m, P = _belief(3)
+
+    def g(x):
+        return np.stack([x[:, 0] ** 3, x[:, 0] * x[:, 1] * x[:, 2], x[:, 1] ** 2 * x[:, 2], 2 * x[:, 0] - x[:, 2]], 1)
+
+    mean, cov, cross = i2c.Cubature().moments(g, m, P)
+    # Isserlis: E[x_i x_j x_k] = m_i m_j m_k + m_i P_jk + m_j P_ik + m_k P_ij
+    e3 = lambda i, j, k: m[i] * m[j] * m[k] + m[i] * P[j, k] + m[j] * P[i, k] + m[k] * P[i, j]  # noqa: E731
+    np.testing.assert_allclose(mean, [e3(0, 0, 0), e3(0, 1, 2), e3(1, 1, 2), 2 * m[0] - m[2]], rtol=QUAD, atol=QUAD)
+    # covariance of a linear map and cross-covariance of a quadratic are exact too
+    a = np.array([2.0, 0.0, -1.0])
+    assert cov[3, 3] == pytest.approx(a @ P @ a, rel=QUAD)
+    _, _, cross_q = i2c.Cubature().moments(lambda x: (x[:, 0] * x[:, 1])[:, None], m, P)
+    np.testing.assert_allclose(cross_q[:, 0], P[:, 0] * m[1] + P[:, 1] * m[0], rtol=1e-12, atol=QUAD)
+    # degree 4 is not integrated exactly: the test can fail
+    L = np.linalg.cholesky(P)
+    white = lambda x: np.linalg.solve(L, (x - m).T)  # noqa: E731
+    mean4, _, _ = i2c.Cubature().moments(lambda x: (white(x)[0] ** 2 * white(x)[1] ** 2)[:, None], m, P)
+    assert abs(mean4[0] - 1.0) > 0.5  # E[xi_0^2 xi_1^2] = 1; the axis points give 0
+
+
+def _double_factorial_moment(k: int) -> float:
+    """E[xi^k] for xi ~ N(0, 1)."""
+    return 0.0 if k % 2 else float(prod(range(k - 1, 0, -2)))
+
+
+@pytest.mark.parametrize("p", [1, 2, 3, 4])
+def test_gauss_hermite_is_exact_up_to_degree_2p_minus_1_per_coordinate(p):
+    m, P = _belief(2, seed=p)
+    L = np.linalg.cholesky(P)
+    for k1, k2 in [(2 * p - 1, 2 * p - 2), (2 * p - 2, 2 * p - 1), (2 * p - 2, 2 * p - 2)]:
+        def g(x, k1=k1, k2=k2):
+            xi = np.linalg.solve(L, (x - m).T).T     # whitened coordinates, where the grid is a product
+            return (xi[:, 0] ** k1 * xi[:, 1] ** k2)[:, None]
+
+        mean, _, _ = i2c.GaussHermite(p).moments(g, m, P)
+        expected = _double_factorial_moment(k1) * _double_factorial_moment(k2)
+        assert mean[0] == pytest.approx(expected, rel=1e-10, abs=1e-10)
+    # degree 2p in one coordinate is beyond the rule
+    mean, _, _ = i2c.GaussHermite(p).moments(lambda x: (np.linalg.solve(L, (x - m).T)[0] ** (2 * p))[:, None], m, P)
+    assert abs(mean[0] - _double_factorial_moment(2 * p)) > 1e-3
+
+
+def test_gauss_hermite_warns_above_its_point_budget():
+    m, P = _belief(4)
+    with pytest.warns(RuntimeWarning, match="evaluates 256 points"):
+        i2c.GaussHermite(4, max_points=100).moments(lambda x: x, m, P)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        i2c.GaussHermite(4).moments(lambda x: x, m, P)
+
+
+@pytest.mark.parametrize("params", [(1.0, 0.0, 0.0), (0.5, 2.0, 0.0), (1e-1, 2.0, 1.0), (1.2, 0.0, 3.0)])
+def test_unscented_weights_and_moments(params):
+    d = 3
+    xi, w_m, w_c = unscented_rule(d, *params)
+    assert w_m.sum() == pytest.approx(1.0, abs=1e-12)
+    m, P = _belief(d, seed=4)
+    # mean of a quadratic is exact for any parameters when the mean weights are used
+    mean, cov, _ = i2c.Unscented(*params).moments(lambda x: (x[:, :1] ** 2 + x[:, 1:2]), m, P)
+    assert mean[0] == pytest.approx(m[0] ** 2 + P[0, 0] + m[1], rel=1e-10)
+    lin_mean, lin_cov, lin_cross = i2c.Unscented(*params).moments(lambda x: x @ np.ones((d, 1)), m, P)
+    assert lin_cov[0, 0] == pytest.approx(P.sum(), rel=1e-10)
+
+
+def test_unscented_default_equals_cubature():
+    m, P = _belief(3, seed=9)
+    g = paper_example_function_3d = lambda x: np.stack([np.sin(x[:, 0]) * x[:, 1], np.cos(x[:, 2])], 1)  # noqa
+    for a, b in zip(i2c.Unscented().moments(g, m, P), i2c.Cubature().moments(g, m, P)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_linearize_finite_differences_equal_the_analytic_jacobian():
+    m, P = _belief(2, seed=3)
+
+    def g(x):
+        return np.stack([np.sin(x[:, 0]) * x[:, 1], np.exp(0.3 * x[:, 1])], 1)
+
+    def jac(x):
+        x0, x1 = x[0]
+        return np.array([[np.cos(x0) * x1, np.sin(x0)], [0.0, 0.3 * np.exp(0.3 * x1)]])
+
+    fd = i2c.Linearize().moments(g, m, P)
+    exact = i2c.Linearize(jacobian=jac).moments(g, m, P)
+    for a, b in zip(fd, exact):
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)  # central differences, h ~ 1e-5
+    J = jac(m[None])
+    np.testing.assert_allclose(exact[1], J @ P @ J.T, rtol=1e-14)
+    np.testing.assert_allclose(exact[0], g(m[None])[0], rtol=1e-14)
+
+
+def test_finite_differences_use_one_batched_call():
+    calls = []
+
+    def g(x):
+        calls.append(x.shape[0])
+        return x**2
+
+    i2c.Linearize().moments(g, np.ones(3), np.eye(3))
+    assert calls == [7]  # the mean and 2d central-difference points
+    calls.clear()
+    i2c.Cubature().moments(g, np.ones(3), np.eye(3))
+    assert calls == [6]  # 2d points, no centre
+
+
+def test_monte_carlo_is_seeded_and_converges_like_one_over_sqrt_n():
+    m, P = paper_example_belief()
+    exact_mean = paper_example_exact(m, P)[0]
+    a = i2c.MonteCarlo(500, seed=3).moments(paper_example_function, m, P)
+    b = i2c.MonteCarlo(500, seed=3).moments(paper_example_function, m, P)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    # root-mean-square error over seeds, for 100 and 10,000 samples: about a tenfold drop
+    errors = {}
+    for n in (100, 10_000):
+        errs = [np.linalg.norm(i2c.MonteCarlo(n, seed=s).moments(paper_example_function, m, P)[0] - exact_mean)
+                for s in range(40)]
+        errors[n] = np.sqrt(np.mean(np.square(errs)))
+    assert 5.0 < errors[100] / errors[10_000] < 20.0, errors
+
+
+def test_paper_example_ordering_against_a_million_samples_and_exact_moments():
+    """Gauss-Hermite(4) beats cubature, which beats linearisation, for the mean and the covariance.
+
+    Measured (Frobenius norm of the error against the exact moments; against the 10^6-sample
+    Monte Carlo in brackets): linearisation mean 0.266 cov 0.280 (0.266, 0.280), cubature
+    mean 0.0259 cov 0.165 (0.0265, 0.165), Gauss-Hermite(4) mean 1.5e-5 cov 1.5e-3
+    (8.2e-4, 1.6e-3). The 10^6-sample Monte Carlo is itself 8e-4 from the exact moments,
+    which is why Gauss-Hermite's error against it is Monte Carlo noise.
+    """
+    m, P = paper_example_belief()
+    exact = paper_example_exact(m, P)
+    mc = monte_carlo_moments(paper_example_function, m, P, samples=1_000_000, seed=0)
+    assert np.linalg.norm(mc[0] - exact[0]) < 3e-3 and np.linalg.norm(mc[1] - exact[1]) < 3e-3
+    errors = {}
+    for name, backend in [("linearize", i2c.Linearize()), ("cubature", i2c.Cubature()),
+                          ("gauss_hermite4", i2c.GaussHermite(4))]:
+        mean, cov, _ = backend.moments(paper_example_function, m, P)
+        errors[name] = {ref: (np.linalg.norm(mean - r[0]), np.linalg.norm(cov - r[1]))
+                        for ref, r in (("mc", mc), ("exact", exact))}
+    for ref in ("mc", "exact"):
+        for k in (0, 1):  # mean, covariance
+            gh, cub, lin = (errors[n][ref][k] for n in ("gauss_hermite4", "cubature", "linearize"))
+            assert gh < cub < lin, (ref, k, errors)
+    # the docstring's figures
+    assert errors["linearize"]["exact"] == pytest.approx((0.266, 0.280), abs=1e-3)
+    assert errors["cubature"]["exact"] == pytest.approx((0.0259, 0.165), abs=1e-3)
+    assert errors["gauss_hermite4"]["exact"][0] < 2e-5 and errors["gauss_hermite4"]["exact"][1] < 2e-3
+
+
+def test_exact_reference_against_monte_carlo():
+    """The analytic reference is itself checked by sampling (different belief, 2e6 samples)."""
+    m, P = np.array([0.3, -0.2]), np.array([[0.4, 0.1], [0.1, 0.2]])
+    exact = paper_example_exact(m, P)
+    mc = monte_carlo_moments(paper_example_function, m, P, samples=2_000_000, seed=1)
+    for a, b in zip(exact, mc):
+        np.testing.assert_allclose(a, b, atol=2.5e-3)
+
+
+def test_statistical_linearisation_reproduces_the_moments():
+    m, P = _belief(3, seed=2)
+    g = lambda x: np.stack([np.sin(x[:, 0]) + x[:, 1] ** 2, np.tanh(x[:, 2])], 1)  # noqa: E731
+    backend = i2c.Cubature()
+    H, b, Omega = statistical_linearization(backend, g, m, P, "test", 0)
+    mean, cov, cross = backend.moments(g, m, P)
+    np.testing.assert_allclose(H @ m + b, mean, atol=1e-13)
+    np.testing.assert_allclose(H @ P @ H.T + Omega, cov, atol=1e-13)
+    np.testing.assert_allclose(P @ H.T, cross, atol=1e-13)
+    assert np.linalg.eigvalsh(Omega).min() > -1e-12
+
+
+def test_names_select_default_backends():
+    assert isinstance(resolve("cubature"), i2c.Cubature)
+    assert isinstance(resolve("gauss_hermite"), i2c.GaussHermite)
+    with pytest.raises(ValueError, match="inference must be one of"):
+        resolve("nope")
+    with pytest.raises(ValueError, match="moments"):
+        resolve(object())
+
+
+def test_singular_belief_uses_an_exact_square_root():
+    """A rank-deficient covariance still gives exact moments for affine maps (eigen-root, no jitter)."""
+    P = np.diag([1.0, 0.0, 2.0])
+    A = np.arange(6.0).reshape(2, 3)
+    for backend in (i2c.Cubature(), i2c.GaussHermite(3), i2c.Unscented(0.5, 2.0, 0.0)):
+        _, cov, cross = backend.moments(lambda x: x @ A.T, np.zeros(3), P)
+        np.testing.assert_allclose(cov, A @ P @ A.T, atol=1e-12)
+        np.testing.assert_allclose(cross, P @ A.T, atol=1e-12)
