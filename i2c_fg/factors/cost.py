@@ -53,7 +53,8 @@ class CostFactor:
             return LinearGaussian(self.affine.H[t], self.affine.b[t], self.affine.Omega[t])
         from ..inference import statistical_linearization
 
-        return statistical_linearization(backend, self.function(t), mean, cov, "cost", t)
+        return statistical_linearization(backend, self.function(t), mean, cov, "cost", t,
+                                         self.measurement.E.shape[1])
 
     def expected_cost(self, mean: np.ndarray, cov: np.ndarray, backend) -> np.ndarray:
         """E_q[C_t] under the marginals N(mean_t, cov_t) of tau_t: [T] (cost units)."""

@@ -49,7 +49,8 @@ class DynamicsFactor:
             return LinearGaussian(self.affine.H[t], self.affine.b[t], self.affine.Omega[t])
         from ..inference import statistical_linearization
 
-        return statistical_linearization(backend, self.function(t), mean, cov, "dynamics", t)
+        return statistical_linearization(backend, self.function(t), mean, cov, "dynamics", t,
+                                         self.noise.shape[-1])
 
     def to_gtsam(self, t: int, lin: LinearGaussian) -> gtsam.JacobianFactor:
         """x_{t+1} - F_x x_t - F_u u_t - c ~ N(0, Omega + Sigma_eta)."""

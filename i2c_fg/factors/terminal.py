@@ -48,7 +48,7 @@ class TerminalFactor:
         from ..inference import statistical_linearization
 
         return statistical_linearization(backend, self.function(), mean, cov, "terminal cost",
-                                         self.horizon)
+                                         self.horizon, self.measurement.E.shape[1])
 
     def expected_cost(self, mean: np.ndarray, cov: np.ndarray, backend) -> float:
         """E_q[C_T] under N(mean, cov) of x_T."""

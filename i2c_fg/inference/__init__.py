@@ -50,13 +50,16 @@ def resolve(inference: str | MomentMatcher) -> MomentMatcher:
 
 
 def statistical_linearization(backend: MomentMatcher, g: Callable[[np.ndarray], np.ndarray], m: np.ndarray,
-                              P: np.ndarray, factor: str, t: int) -> LinearGaussian:
+                              P: np.ndarray, factor: str, t: int, dim_y: int | None = None) -> LinearGaussian:
     """(H, b, Omega) of y = g(x) at N(m, P) from the backend's moments (see module docstring).
 
-    factor and t name the factor for error messages.
+    factor and t name the factor for error messages; dim_y, when given, is the
+    output dimension g must return ([N, dim_y] for N points).
     """
     if backend is None:
         raise ValueError(f"the {factor} factor is nonlinear: choose an inference backend")
+    if dim_y is not None:
+        g = _shape_checked(g, dim_y)
     try:
         mu_y, S_y, C_xy = backend.moments(g, m, P)
     except NumericalError as error:
@@ -70,6 +73,18 @@ def statistical_linearization(backend: MomentMatcher, g: Callable[[np.ndarray], 
     H = np.ascontiguousarray(HT.T)
     Omega = symmetrize(S_y - H @ P @ HT)
     return LinearGaussian(H, mu_y - H @ m, Omega)
+
+
+def _shape_checked(g: Callable[[np.ndarray], np.ndarray], dim_y: int) -> Callable[[np.ndarray], np.ndarray]:
+    def checked(x: np.ndarray) -> np.ndarray:
+        y = np.asarray(g(x))
+        if y.shape != (x.shape[0], dim_y):
+            raise NumericalError(f"function returned shape {list(y.shape)} for {x.shape[0]} points, "
+                                 f"expected [{x.shape[0]}, {dim_y}]")
+        return y
+
+    checked.jacobian = getattr(g, "jacobian", None)
+    return checked
 
 from .cubature import Cubature  # noqa: E402
 from .gauss_hermite import GaussHermite  # noqa: E402
