@@ -24,7 +24,11 @@ and the full gain just inside.
 
 The hanging start is a symmetric equilibrium: with an initial action mean of
 exactly zero EM never leaves it, so the recommended control prior has a small
-seeded random mean (0.01 N(0, 1)).
+seeded random mean (0.01 N(0, 1)). Recommended settings (measured in
+``benchmarks/pendulum.py``): cubature, closed-form alpha from 1/100, the expert
+controller and Sigma_u = 0.5, 200 iterations. The original configuration
+(open-loop controller, Sigma_u = 2) plans a swing-up too, but its posterior
+feedback gains do not carry a rollout of the model to the top.
 
 Example::
 
@@ -73,8 +77,8 @@ def make(horizon: int = 100, seed: int = 0, noise: float = 1e-5) -> Task:
         "inference": "cubature",
         "alpha": 1.0 / 100.0,
         "alpha_update": "closed_form",
-        "controller": "open_loop",
-        "control_prior": LinearGaussianPolicy.open_loop(mu_u, 2.0 * np.eye(1), horizon, 2),
+        "controller": "expert",
+        "control_prior": LinearGaussianPolicy.open_loop(mu_u, 0.5 * np.eye(1), horizon, 2),
         "iterations": 200,
     }
     return Task(dyn, cost, Gaussian(np.array([np.pi, 0.0]), 1e-5 * np.eye(2)), horizon, name="pendulum",
