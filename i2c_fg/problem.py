@@ -241,7 +241,8 @@ class Task:
     of :class:`~i2c_fg.I2C` and ``iterations`` of its ``fit``), used when not given;
     action_limits: (low [du], high [du]) that the dynamics saturate the applied
     action to (the cost sees the commanded action), or None; dt: the time step in
-    seconds (for plots; 1.0 for discrete-time tasks).
+    seconds (for plots; 1.0 for discrete-time tasks); params: the physical parameter
+    object of a simulated system (it builds the plant, see :meth:`make_plant`).
     """
 
     dynamics: LinearDynamics | FunctionDynamics
@@ -252,6 +253,7 @@ class Task:
     settings: Mapping[str, Any] = field(default_factory=dict, compare=False)
     action_limits: tuple[Array, Array] | None = None
     dt: float = 1.0
+    params: Any = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
@@ -285,6 +287,14 @@ class Task:
             if self.cost.terminal_h is None and dzT != dx:
                 raise ValueError(f"terminal_target must have dimension dx = {dx} when terminal_h is None, got {dzT}")
             _probe("cost terminal_h", self.cost.terminal_features(probe_x), (1, dzT))
+
+    def make_plant(self):
+        """A fresh PyBullet plant of this task's system (tasks with a parameter object only)."""
+        if self.params is None:
+            raise ValueError(f"task {self.name!r} has no simulated plant (no parameter object)")
+        from .plant import PyBulletPlant
+
+        return PyBulletPlant(self.params)
 
     @property
     def dim_x(self) -> int:

@@ -10,11 +10,13 @@ from __future__ import annotations
 from typing import Callable
 
 from ..problem import Task
-from . import linear, pendulum
+from . import cartpole, double_cartpole, linear, pendulum
 
 _REGISTRY: dict[str, Callable[..., Task]] = {
     "linear": linear.make,
     "pendulum": pendulum.make,
+    "cartpole": cartpole.make,
+    "double_cartpole": double_cartpole.make,
 }
 
 

@@ -1,0 +1,117 @@
+"""Plants: the simulated systems a policy is scored on.
+
+A plant has ``reset(x0)``, ``step(u) -> x``, ``state`` and ``render() -> RGB array``.
+:class:`PyBulletPlant` simulates a URDF written from a task's parameter object
+in its own DIRECT (headless) client, configured so that PyBullet integrates the
+same equations as the model: joint motors off, link and joint damping off, the
+joint velocity clamp raised, inertias from the file, gravity set, the cart
+force applied by torque control every step, ``numSubSteps`` semi-implicit
+Euler substeps. A client must not be shared between threads (PyBullet never
+releases the GIL); each plant owns one and closes it with ``close()``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from typing import Protocol
+
+import numpy as np
+import pybullet
+
+
+class Plant(Protocol):
+    def reset(self, x0: np.ndarray) -> np.ndarray: ...
+
+    def step(self, u: np.ndarray) -> np.ndarray: ...
+
+    @property
+    def state(self) -> np.ndarray: ...
+
+    def render(self) -> np.ndarray: ...
+
+
+class PyBulletPlant:
+    """A cart-pole chain (PoleChainParams) in PyBullet.
+
+    motors_off / damping_off: apply the configuration that makes the plant match the
+    closed form (turn them off only to show what PyBullet does by default).
+    """
+
+    def __init__(self, params, motors_off: bool = True, damping_off: bool = True) -> None:
+        self.params = params
+        self.client = pybullet.connect(pybullet.DIRECT)
+        with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
+            f.write(params.urdf())
+            path = f.name
+        try:
+            self.body = pybullet.loadURDF(path, useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+                                          physicsClientId=self.client)
+        finally:
+            os.unlink(path)
+        c = self.client
+        pybullet.setGravity(0, 0, -params.gravity, physicsClientId=c)
+        pybullet.setPhysicsEngineParameter(fixedTimeStep=params.dt, numSubSteps=params.substeps, physicsClientId=c)
+        self.joints = list(range(pybullet.getNumJoints(self.body, physicsClientId=c)))
+        for j in self.joints:
+            if motors_off:
+                pybullet.setJointMotorControl2(self.body, j, pybullet.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
+            if damping_off:
+                pybullet.changeDynamics(self.body, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                                        physicsClientId=c)
+            pybullet.changeDynamics(self.body, j, maxJointVelocity=1e4, physicsClientId=c)
+        self.reset(np.zeros(params.dim_x))
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        q, qd = self.params.to_joint(np.asarray(x0, dtype=float))
+        for j in self.joints:
+            pybullet.resetJointState(self.body, j, float(q[j]), float(qd[j]), physicsClientId=self.client)
+        return self.state
+
+    @property
+    def state(self) -> np.ndarray:
+        states = pybullet.getJointStates(self.body, self.joints, physicsClientId=self.client)
+        return self.params.from_joint([s[0] for s in states], [s[1] for s in states])
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Apply command u [1] (saturated and geared as in the model) for one control step."""
+        force = float(self.params.force(np.asarray(u, dtype=float).reshape(1, 1))[0])
+        pybullet.setJointMotorControl2(self.body, 0, pybullet.TORQUE_CONTROL, force=force,
+                                       physicsClientId=self.client)
+        pybullet.stepSimulation(physicsClientId=self.client)
+        return self.state
+
+    def mass_matrix(self, x: np.ndarray) -> np.ndarray:
+        """PyBullet's joint-space mass matrix at state x (relative pole coordinates)."""
+        q, _ = self.params.to_joint(x)
+        return np.array(pybullet.calculateMassMatrix(self.body, [float(v) for v in q], physicsClientId=self.client))
+
+    def inverse_dynamics(self, x: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """Joint forces for joint accelerations qdd at state x (relative coordinates)."""
+        q, qd = self.params.to_joint(x)
+        return np.array(pybullet.calculateInverseDynamics(self.body, [float(v) for v in q], [float(v) for v in qd],
+                                                          [float(v) for v in qdd], physicsClientId=self.client))
+
+    def render(self, width: int = 320, height: int = 240) -> np.ndarray:
+        """An RGB image [height, width, 3] from a fixed side camera (ER_TINY_RENDERER, headless)."""
+        reach = sum(self.params.pole_lengths)
+        cart_x = self.state[0]
+        view = pybullet.computeViewMatrix(cameraEyePosition=[cart_x, -3.0 * reach - 1.0, 0.2],
+                                          cameraTargetPosition=[cart_x, 0.0, 0.2], cameraUpVector=[0, 0, 1],
+                                          physicsClientId=self.client)
+        proj = pybullet.computeProjectionMatrixFOV(fov=45, aspect=width / height, nearVal=0.05, farVal=20,
+                                                   physicsClientId=self.client)
+        _, _, rgba, _, _ = pybullet.getCameraImage(width, height, view, proj, renderer=pybullet.ER_TINY_RENDERER,
+                                                   physicsClientId=self.client)
+        return np.reshape(np.asarray(rgba, dtype=np.uint8), (height, width, 4))[:, :, :3]
+
+    def close(self) -> None:
+        if self.client is not None and pybullet.isConnected(self.client):
+            pybullet.disconnect(self.client)
+        self.client = None
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order
+        try:
+            self.close()
+        except Exception:
+            pass

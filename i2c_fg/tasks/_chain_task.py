@@ -1,0 +1,31 @@
+"""Build a Task for a cart-pole chain from its parameter object (shared by the cart-pole tasks)."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import numpy as np
+
+from ..em import RatioLimitedAlpha
+from ..gaussian import Gaussian
+from ..policy import LinearGaussianPolicy
+from ..problem import FunctionDynamics, QuadraticCost, Task
+
+
+def chain_task(name, params, horizon, integrator, x0, x0_cov, noise, features, target, weight, terminal_features,
+               terminal_target, terminal_weight, settings, seed) -> Task:
+    if integrator not in ("euler", "rk4"):
+        raise ValueError(f"integrator must be 'euler' or 'rk4', got {integrator!r}")
+    dx = params.dim_x
+    dynamics = FunctionDynamics(partial(params.step, integrator=integrator), dx, 1, noise_cov=noise * np.eye(dx))
+    cost = QuadraticCost(target, weight, h=features, terminal_target=terminal_target,
+                         terminal_weight=terminal_weight, terminal_h=terminal_features)
+    settings = dict(settings)
+    sigma_u = settings.pop("sigma_u")
+    mu_u = 0.01 * np.random.default_rng(seed).standard_normal((horizon, 1))
+    settings["control_prior"] = LinearGaussianPolicy.open_loop(mu_u, sigma_u * np.eye(1), horizon, dx)
+    if settings.get("alpha_update") == "ratio_limited":
+        settings["alpha_update"] = RatioLimitedAlpha(0.99, 1.01)
+    limit = params.force_limit
+    return Task(dynamics, cost, Gaussian(x0, x0_cov * np.eye(dx)), horizon, name=name, settings=settings,
+                action_limits=(np.array([-limit]), np.array([limit])), dt=params.dt, params=params)

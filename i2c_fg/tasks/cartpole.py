@@ -1,0 +1,57 @@
+"""Cart-pole swing-up (the paper's, with the original code's parameters).
+
+| index | name | unit |
+|---|---|---|
+| 0 | x (cart position) | m |
+| 1 | theta (pole angle, 0 upright, + towards +x) | rad |
+| 2 | xdot | m/s |
+| 3 | thetadot | rad/s |
+
+Action: cart force command u [N], saturated to |u| <= 5 inside the dynamics (the
+cost sees the commanded u). Dynamics: the closed form of
+:mod:`~i2c_fg.tasks.poles` for one pole (M_c = 0.37 kg, m = 0.127 kg, half-length
+0.3365 m, rod inertia m L^2 / 12, g = 9.81), which is the classic
+thetaddot = (M_t g sin th - m l sin th cos th thetadot^2 - F cos th) / (l (4/3 M_t - m cos^2 th)).
+dt = 0.004 s, semi-implicit Euler (PyBullet's scheme), T = 500 (2 s).
+Start x_0 ~ N([0, pi, 0, 0], 1e-5 I); process noise 1e-8 I.
+Cost z = [x, sin theta, cos theta, xdot, thetadot, u] -> [0, 0, 1, 0, 0, 0],
+Theta = diag(1, 1, 100, 10, 1, 1); terminal on the first five with the same weights.
+
+Example::
+
+    import i2c_fg as i2c
+    task = i2c.tasks.make("cartpole")
+    result = i2c.I2C(task, inference="cubature").fit()
+    plant = task.make_plant()          # PyBullet, headless
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .poles import PoleChainParams
+from ._chain_task import chain_task
+
+PARAMS = PoleChainParams(cart_mass=0.37, pole_masses=(0.127,), pole_lengths=(2 * 0.3365,), gravity=9.81,
+                         gear=1.0, force_limit=5.0, dt=0.004, substeps=1)
+
+
+def features(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    return np.stack([x[:, 0], np.sin(x[:, 1]), np.cos(x[:, 1]), x[:, 2], x[:, 3], u[:, 0]], axis=1)
+
+
+def terminal_features(x: np.ndarray) -> np.ndarray:
+    return np.stack([x[:, 0], np.sin(x[:, 1]), np.cos(x[:, 1]), x[:, 2], x[:, 3]], axis=1)
+
+
+def make(horizon: int = 500, params: PoleChainParams = PARAMS, seed: int = 0, integrator: str = "euler"):
+    weights = np.array([1.0, 1.0, 100.0, 10.0, 1.0])
+    return chain_task(
+        name="cartpole", params=params, horizon=horizon, integrator=integrator,
+        x0=np.array([0.0, np.pi, 0.0, 0.0]), x0_cov=1e-5, noise=1e-8,
+        features=features, target=np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), weight=np.diag(np.r_[weights, 1.0]),
+        terminal_features=terminal_features, terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 0.0]),
+        terminal_weight=np.diag(weights),
+        settings={"inference": "cubature", "alpha": 1.0 / 80.0, "alpha_update": "closed_form",
+                  "controller": "expert", "sigma_u": 1.0, "iterations": 100},
+        seed=seed)
