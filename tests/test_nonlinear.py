@@ -70,8 +70,8 @@ def test_terminal_cost_shapes_the_smoothed_trajectory(name):
     with_terminal = i2c.Task(base.dynamics, i2c.QuadraticCost(cost.target, cost.weight, h=cost.h,
                                                               terminal_target=target,
                                                               terminal_weight=np.diag([100.0, 1.0])), base.x0, 30)
-    prior = base.settings["control_prior"]
-    prior = i2c.LinearGaussianPolicy(prior.K[:30], prior.k[:30], prior.cov[:30])
+    mu_u = 0.01 * np.random.default_rng(0).standard_normal((30, 1))
+    prior = i2c.LinearGaussianPolicy.open_loop(mu_u, 2.0 * np.eye(1), 30, 2)
     posts = [estep(ControlGraph.from_task(t, prior, 0.1), BACKENDS[name])[0] for t in (no_terminal, with_terminal)]
     assert np.abs(posts[1].mean - posts[0].mean).max() > 1e-2
     d0 = abs(posts[0].terminal.mean[0] - target[0])
