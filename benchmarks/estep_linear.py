@@ -19,10 +19,10 @@ from gtsam.symbol_shorthand import U, X
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
+from i2c_fg.smoother import estep, forward, rts  # noqa: E402
+
 from conftest import to_graph  # noqa: E402
 from reference import dense_precision, random_problem  # noqa: E402
-
-from i2c_fg.smoother import estep, forward, rts  # noqa: E402
 
 
 def median_time(fn, repeats: int) -> float:
@@ -53,15 +53,16 @@ def main() -> None:
         p = random_problem(np.random.default_rng(T), 4, 2, T=T, noise=0.01)
         graph = to_graph(p)
         fwd = forward(graph)
-        entries = {
-            "RTS E-step": median_time(lambda: estep(graph, smoother="rts"), args.repeats),
-            "  forward sweep": median_time(lambda: forward(graph), args.repeats),
-            "  backward RTS": median_time(lambda: rts(fwd), args.repeats),
-            "GTSAM backward pass": median_time(lambda: estep(graph, smoother="gtsam"), max(3, args.repeats // 2)),
-            "GTSAM optimize+Marginals": median_time(lambda: gtsam_marginals_all(graph), 3),
+        jobs = {
+            "RTS E-step": (lambda g=graph: estep(g, smoother="rts"), args.repeats),
+            "  forward sweep": (lambda g=graph: forward(g), args.repeats),
+            "  backward RTS": (lambda f=fwd: rts(f), args.repeats),
+            "GTSAM backward pass": (lambda g=graph: estep(g, smoother="gtsam"), max(3, args.repeats // 2)),
+            "GTSAM optimize+Marginals": (lambda g=graph: gtsam_marginals_all(g), 3),
         }
         if T <= args.dense_limit:
-            entries["dense precision solve"] = median_time(lambda: dense_precision(p), 1 if T >= 1000 else 3)
+            jobs["dense precision solve"] = (lambda q=p: dense_precision(q), 1 if T >= 1000 else 3)
+        entries = {name: median_time(fn, repeats) for name, (fn, repeats) in jobs.items()}
         rows.append((T, entries))
     names = list(rows[0][1])
     print("E-step time per time step (microseconds), dx = 4, du = 2, median of repeats\n")

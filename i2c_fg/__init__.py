@@ -5,9 +5,17 @@
 """
 
 from . import inference, tasks
+from .em import (
+                 I2C,
+                 CalibratedAlpha,
+                 ClosedFormAlpha,
+                 FixedAlpha,
+                 History,
+                 I2CResult,
+                 RatioLimitedAlpha,
+                 closed_form_alpha,
+)
 from .evaluate import Evaluation, evaluate
-from .em import (CalibratedAlpha, ClosedFormAlpha, FixedAlpha, History, I2C, I2CResult, RatioLimitedAlpha,
-                 closed_form_alpha)
 from .gaussian import Gaussian, NotPositiveDefinite, NumericalError
 from .graph import ControlGraph, Linearization
 from .inference import Cubature, GaussHermite, Linearize, MonteCarlo, Unscented
@@ -19,9 +27,9 @@ from .smoother import Posterior, estep
 __version__ = "0.1.0"
 
 __all__ = [
-    "CalibratedAlpha", "ClosedFormAlpha", "Evaluation", "evaluate", "ControlGraph", "Cubature", "FixedAlpha", "FunctionDynamics",
-    "GaussHermite", "Gaussian", "History", "I2C", "I2CResult", "LQRSolution", "LinearDynamics",
-    "ExpertPolicy", "LinearGaussianPolicy", "Linearization", "Linearize", "MonteCarlo", "NotPositiveDefinite", "NumericalError",
-    "Posterior", "QuadraticCost", "RatioLimitedAlpha", "Task", "Unscented", "closed_form_alpha", "estep",
-    "inference", "solve_lqr", "task_lqr", "tasks",
+    "CalibratedAlpha", "closed_form_alpha", "ClosedFormAlpha", "ControlGraph", "Cubature", "estep", "evaluate",
+    "Evaluation", "ExpertPolicy", "FixedAlpha", "FunctionDynamics", "GaussHermite", "Gaussian", "History", "I2C",
+    "I2CResult", "inference", "LinearDynamics", "LinearGaussianPolicy", "Linearization", "Linearize", "LQRSolution",
+    "MonteCarlo", "NotPositiveDefinite", "NumericalError", "Posterior", "QuadraticCost", "RatioLimitedAlpha",
+    "solve_lqr", "Task", "task_lqr", "tasks", "Unscented",
 ]

@@ -3,18 +3,23 @@
     i2c-fg solve TASK [--inference NAME] [--iterations N] [--controller MODE] [--out DIR] [--seed S] [--quiet]
     i2c-fg tasks
 
-``solve`` runs EM on a registered task with per-iteration progress, rolls the
-resulting policy out on the task's model from the mean initial state, prints a
-summary and, with ``--out``, writes plots (trajectory with 2-sigma bands, cost and
-alpha per iteration, feedback gains), the result arrays (``result.npz``) and a
-JSON summary. For linear tasks the summary compares with exact LQR.
-Bad arguments exit with status 2 and a one-line message, before any work, and
-nothing partial is written.
+``solve`` runs EM on a registered task with per-iteration progress (iteration,
+expected cost, alpha, time), rolls the posterior feedback policy out from the mean
+initial state on the task's PyBullet plant (or its model, for tasks without one),
+prints a summary (final state, planned and simulated cost, success) and, with
+``--out``, writes: ``trajectory.png`` (smoothed states and actions with 2-sigma
+bands, and the rollout), ``history.png`` (cost and alpha per iteration),
+``gains.png`` (the feedback gains), ``rollout.gif`` (the PyBullet rollout,
+rendered headless), ``result.npz`` (the arrays) and ``summary.json``. For linear
+tasks the summary compares with exact LQR. Bad arguments exit with status 2 and a
+one-line message, before any work; outputs are written to a temporary directory
+and moved into DIR only when complete.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import shutil
@@ -74,18 +79,22 @@ def solve(args) -> dict:
         raise UsageError(f"--inference must be one of {', '.join(sorted(BACKENDS))}, got {args.inference!r}")
     _check_out(args.out)
 
-    task = task_registry.make(args.task)
+    maker = task_registry._REGISTRY[args.task]
+    task = maker(seed=args.seed) if "seed" in inspect.signature(maker).parameters else maker()
     solver = I2C(task, inference=args.inference, controller=args.controller)
     result = solver.fit(iterations=args.iterations, progress=not args.quiet)
     post = result.posterior
-    x, u = _rollout(task, result.policy)
+    on_plant = task.params is not None
+    x, u, frames = _rollout(task, result.policy, render=args.out is not None)
     summary = {
         "task": task.name,
         "iterations": int(result.history.iterations),
         "alpha": float(result.alpha),
         "planned_expected_cost": post.total_cost,
+        "rollout_on": "pybullet" if on_plant else "model",
         "rollout_cost": float(task.trajectory_cost(x, u).sum()),
         "final_state": x[-1].tolist(),
+        "success": None if task.success is None else bool(task.success(x[-1])),
         "time_per_iteration_s": float(np.median(result.history.time)),
     }
     lqr = None
@@ -100,43 +109,68 @@ def solve(args) -> dict:
         summary["max_gain_gap_to_lqr"] = float(np.abs(result.policy.K - lqr.K).max())
     _print_summary(summary)
     if args.out is not None:
-        _write(args.out, task, result, x, u, lqr, summary)
+        _write(args.out, task, result, x, u, frames, lqr, summary)
     return summary
 
 
-def _rollout(task, policy) -> tuple[np.ndarray, np.ndarray]:
-    """Noiseless closed-loop rollout of the mean policy on the task's model from the mean x_0."""
+def _rollout(task, policy, render: bool, frames_wanted: int = 40):
+    """Noiseless closed-loop rollout of the mean policy from the mean x_0: on the PyBullet plant
+    when the task has one (with rendered frames), else on the model."""
     x = np.empty((task.horizon + 1, task.dim_x))
     u = np.empty((task.horizon, task.dim_u))
     x[0] = task.x0.mean
-    for t in range(task.horizon):
-        u[t] = policy(t, x[t])
-        x[t + 1] = task.dynamics(x[t][None], u[t][None], t)[0]
-    return x, u
+    frames = []
+    if task.params is None:
+        for t in range(task.horizon):
+            u[t] = policy(t, x[t])
+            x[t + 1] = task.dynamics(x[t][None], u[t][None], t)[0]
+        return x, u, frames
+    plant = task.make_plant()
+    every = max(1, task.horizon // frames_wanted)
+    try:
+        plant.reset(x[0])
+        for t in range(task.horizon):
+            if render and t % every == 0:
+                frames.append(plant.render(320, 240))
+            u[t] = policy(t, x[t])
+            x[t + 1] = plant.step(u[t])
+        if render:
+            frames.append(plant.render(320, 240))
+    finally:
+        plant.close()
+    return x, u, frames
 
 
 def _print_summary(summary: dict) -> None:
     print(f"task {summary['task']}: {summary['iterations']} EM iterations, "
           f"{1e3 * summary['time_per_iteration_s']:.2f} ms per iteration, final alpha {summary['alpha']:.4g}")
     print(f"  planned expected cost {summary['planned_expected_cost']:.6g}, "
-          f"rollout cost {summary['rollout_cost']:.6g}")
-    print(f"  final state {np.array2string(np.array(summary['final_state']), precision=4)}")
+          f"rollout cost on the {summary['rollout_on']} {summary['rollout_cost']:.6g}")
+    print(f"  final state {np.array2string(np.array(summary['final_state']), precision=4)}"
+          + ("" if summary["success"] is None else f"  success: {summary['success']}"))
     if "lqr_cost" in summary:
         print(f"  exact LQR cost {summary['lqr_cost']:.6g}: relative gap {summary['relative_cost_gap_to_lqr']:.3e}, "
               f"max |K - K_lqr| {summary['max_gain_gap_to_lqr']:.3e}")
 
 
-def _write(out: Path, task, result, x, u, lqr, summary) -> None:
+def _write(out: Path, task, result, x, u, frames, lqr, summary) -> None:
     """Write every output into a temporary directory, then move the files into ``out``."""
     from . import plotting
 
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out) as tmp:
         tmp = Path(tmp)
-        reference = lqr.rollout(task.x0.mean) if lqr is not None else None
-        plotting.save(plotting.trajectory(result.posterior, reference=reference), tmp / "trajectory.png")
+        reference, label = (lqr.rollout(task.x0.mean), "LQR") if lqr is not None else ((x, u), "rollout")
+        if task.params is not None:
+            label = "PyBullet rollout"
+        plotting.save(plotting.trajectory(result.posterior, dt=task.dt, state_names=task.state_names,
+                                          action_names=task.action_names, reference=reference,
+                                          reference_label=label),
+                      tmp / "trajectory.png")
         plotting.save(plotting.history(result.history), tmp / "history.png")
-        plotting.save(plotting.gains(result.policy, None if lqr is None else lqr.K), tmp / "gains.png")
+        plotting.save(plotting.gains(result.policy, None if lqr is None else lqr.K, dt=task.dt), tmp / "gains.png")
+        if frames:
+            plotting.gif(frames, tmp / "rollout.gif", fps=max(1, round(len(frames) / (task.horizon * task.dt))))
         post = result.posterior
         np.savez(tmp / "result.npz", mean=post.mean, cov=post.cov, terminal_mean=post.terminal.mean,
                  terminal_cov=post.terminal.cov, expected_cost=post.expected_cost, K=result.policy.K,

@@ -145,6 +145,6 @@ class NumericalError(RuntimeError):
             where.append(f"time step {self.time_step}")
         return f"{self.detail} ({', '.join(where)})" if where else self.detail
 
-    def at_iteration(self, iteration: int, result=None) -> "NumericalError":
+    def at_iteration(self, iteration: int, result=None) -> NumericalError:
         """The same error, located at an EM iteration and carrying the best result so far."""
         return NumericalError(self.detail, self.time_step, iteration, result)

@@ -14,11 +14,9 @@ from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import gtsam
-import numpy as np
 from gtsam.symbol_shorthand import U, X
 
-from .factors import (ControlPriorFactor, CostFactor, DynamicsFactor, InitialStateFactor, LinearGaussian,
-                      TerminalFactor)
+from .factors import ControlPriorFactor, CostFactor, DynamicsFactor, InitialStateFactor, LinearGaussian, TerminalFactor
 
 
 class Linearization(NamedTuple):
@@ -48,7 +46,7 @@ class ControlGraph:
     alpha: float
 
     @classmethod
-    def from_task(cls, task, prior, alpha: float, stochastic: bool = True) -> "ControlGraph":
+    def from_task(cls, task, prior, alpha: float, stochastic: bool = True) -> ControlGraph:
         """Build the graph for a control prior (LinearGaussianPolicy or ExpertPolicy);
         ``stochastic=False`` plans certainty-equivalent (Sigma_eta = 0)."""
         T, dx, du = task.horizon, task.dim_x, task.dim_u
@@ -64,7 +62,7 @@ class ControlGraph:
             alpha=float(alpha),
         )
 
-    def with_prior(self, prior, alpha: float) -> "ControlGraph":
+    def with_prior(self, prior, alpha: float) -> ControlGraph:
         """The same task with another control prior and alpha (no other factor is rebuilt)."""
         return replace(self, control=ControlPriorFactor.from_policy(prior), alpha=float(alpha))
 

@@ -95,9 +95,9 @@ class PyBulletPlant:
     def render(self, width: int = 320, height: int = 240) -> np.ndarray:
         """An RGB image [height, width, 3] from a fixed side camera (ER_TINY_RENDERER, headless)."""
         reach = sum(self.params.pole_lengths)
-        cart_x = self.state[0]
-        view = pybullet.computeViewMatrix(cameraEyePosition=[cart_x, -3.0 * reach - 1.0, 0.2],
-                                          cameraTargetPosition=[cart_x, 0.0, 0.2], cameraUpVector=[0, 0, 1],
+        cart_x = float(self.state[0])  # the camera follows the cart along the rail
+        view = pybullet.computeViewMatrix(cameraEyePosition=[cart_x, -2.2 * reach - 0.5, 0.1],
+                                          cameraTargetPosition=[cart_x, 0.0, 0.1], cameraUpVector=[0, 0, 1],
                                           physicsClientId=self.client)
         proj = pybullet.computeProjectionMatrixFOV(fov=45, aspect=width / height, nearVal=0.05, farVal=20,
                                                    physicsClientId=self.client)

@@ -6,7 +6,7 @@ matplotlib Figure; nothing here calls ``plt.show()``.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -94,3 +94,11 @@ def curves(x, ys: dict, xlabel: str, ylabel: str, logy: bool = False, logx: bool
     ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def gif(frames, path, fps: int = 20) -> None:
+    """Write RGB frames [H, W, 3] (uint8) as a looping GIF."""
+    from PIL import Image
+
+    images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True)

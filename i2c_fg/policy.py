@@ -44,7 +44,7 @@ class LinearGaussianPolicy:
             object.__setattr__(self, name, value)
 
     @classmethod
-    def open_loop(cls, mean: np.ndarray, cov: np.ndarray, horizon: int, dim_x: int) -> "LinearGaussianPolicy":
+    def open_loop(cls, mean: np.ndarray, cov: np.ndarray, horizon: int, dim_x: int) -> LinearGaussianPolicy:
         """u_t ~ N(mean_t, cov_t) independent of x; mean [du] or [T, du], cov [du, du] or [T, du, du]."""
         T = _checks.positive_int("horizon", horizon)
         mean = _checks.as_float_array("control mean", mean)
@@ -54,7 +54,7 @@ class LinearGaussianPolicy:
         return cls(np.zeros((T, du, dim_x)), mean, cov)
 
     @classmethod
-    def from_joint(cls, mean: np.ndarray, cov: np.ndarray, dim_x: int) -> "LinearGaussianPolicy":
+    def from_joint(cls, mean: np.ndarray, cov: np.ndarray, dim_x: int) -> LinearGaussianPolicy:
         """The conditional p(u_t | x_t) of joint marginals N(mean_t, cov_t) of [x_t; u_t].
 
         mean: [T, dx+du]; cov: [T, dx+du, dx+du].

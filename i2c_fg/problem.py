@@ -13,9 +13,10 @@ a non-finite entry, an asymmetric or indefinite matrix or a bad horizon raises
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -254,6 +255,9 @@ class Task:
     action_limits: tuple[Array, Array] | None = None
     dt: float = 1.0
     params: Any = field(default=None, compare=False)
+    success: Callable[[Array], bool] | None = field(default=None, compare=False)
+    state_names: tuple[str, ...] | None = field(default=None, compare=False)
+    action_names: tuple[str, ...] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))

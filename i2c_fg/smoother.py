@@ -30,7 +30,6 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import U, X
 from scipy.linalg import lapack, solve_triangular
@@ -350,7 +349,7 @@ def gtsam_marginals(graph: ControlGraph, lin: Linearization) -> tuple[np.ndarray
     for i in range(bayes_net.size()):
         c = bayes_net.at(i)
         keys = list(c.keys())
-        R, rhs, S = c.R(), c.d(), c.S()
+        R, S = c.R(), c.S()
         model = c.get_model()
         sigmas = np.ones(R.shape[0]) if model is None else np.asarray(model.sigmas())
         Rinv = solve_triangular(R, np.eye(R.shape[0]), lower=False)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 import i2c_fg as i2c
 from i2c_fg.graph import ControlGraph
 

@@ -127,7 +127,6 @@ def dense_covariance(p: LinearProblem) -> DensePosterior:
     the weights must be positive definite (the measurement noise (alpha W)^-1 exists).
     """
     T, dx, du = p.T, p.dx, p.du
-    d = dx + du
     nw = dx + T * (du + dx)
     M, offset = np.zeros((p.size, nw)), np.zeros(p.size)
     Sw = np.zeros((nw, nw))

@@ -86,8 +86,8 @@ def test_user_function_with_wrong_shape_is_reported_with_factor_and_step():
 
     task = i2c.Task(i2c.FunctionDynamics(f, 2, 1), i2c.QuadraticCost(np.zeros(3), np.eye(3)),
                     i2c.Gaussian(np.zeros(2), np.eye(2)), 5)
-    with pytest.raises(i2c.NumericalError, match=r"dynamics factor: function returned shape \[6, 1\] for 6 points, expected \[6, 2\]"
-                                                 r".*EM iteration 0, time step 0"):
+    message = r"dynamics factor: function returned shape \[6, 1\] for 6 points, expected \[6, 2\]"
+    with pytest.raises(i2c.NumericalError, match=message + r".*EM iteration 0, time step 0"):
         i2c.I2C(task, inference="cubature").fit(iterations=1)
 
 
@@ -115,3 +115,29 @@ def test_certainty_equivalent_planning_ignores_the_process_noise():
     ref = estep(ControlGraph.from_task(quiet, prior, 0.1), i2c.Cubature())[0]
     np.testing.assert_allclose(ce.mean, ref.mean, atol=1e-12)
     assert np.trace(s.state_cov[-1]) > 2 * np.trace(ce.state_cov[-1])  # measured 0.87 against 0.37
+
+
+def test_linearize_uses_the_models_jacobian_when_given():
+    from i2c_fg.tasks import pendulum
+
+    def jacobian(x, u):
+        theta, thetadot = x[:, 0], x[:, 1]
+        dt, a = pendulum.DT, 1.5 * pendulum.G / pendulum.LENGTH
+        saturated = np.abs(u[:, 0]) > pendulum.U_MAX
+        dacc = np.stack([a * np.cos(theta), np.full_like(theta, -pendulum.DAMPING),
+                         np.where(saturated, 0.0, 3.0)], axis=1)  # d thetaddot / d (theta, thetadot, u)
+        dv = dt * dacc + np.array([0.0, 1.0, 0.0])
+        dth = dt * dv + np.array([1.0, 0.0, 0.0])
+        return np.stack([dth, dv], axis=1)
+
+    calls = []
+    base = i2c.tasks.make("pendulum", horizon=20)
+    jac = lambda x, u: calls.append(1) or jacobian(x, u)
+    with_jac = i2c.Task(i2c.FunctionDynamics(pendulum.dynamics, 2, 1, noise_cov=base.dynamics.noise_cov,
+                                             jacobian=jac), base.cost, base.x0, 20)
+    prior = i2c.LinearGaussianPolicy.open_loop(np.full((20, 1), 0.3), np.eye(1), 20, 2)
+    fd = estep(ControlGraph.from_task(base, prior, 0.1), i2c.Linearize())[0]
+    exact = estep(ControlGraph.from_task(with_jac, prior, 0.1), i2c.Linearize())[0]
+    assert len(calls) == 20  # one Jacobian per dynamics factor
+    np.testing.assert_allclose(exact.mean, fd.mean, atol=1e-7)
+    np.testing.assert_allclose(exact.cov, fd.cov, atol=1e-7)

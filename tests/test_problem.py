@@ -24,14 +24,16 @@ def test_valid_task_builds():
 
 @pytest.mark.parametrize("bad, match", [
     (lambda: i2c.Gaussian(np.zeros(2), np.eye(3)), r"Gaussian cov must have shape \[2, 2\].*got shape \[3, 3\]"),
-    (lambda: i2c.Gaussian(np.zeros((2, 1)), np.eye(2)), r"Gaussian mean must have shape a 1-D array, got shape \[2, 1\]"),
+    (lambda: i2c.Gaussian(np.zeros((2, 1)), np.eye(2)),
+     r"Gaussian mean must have shape a 1-D array, got shape \[2, 1\]"),
     (lambda: i2c.LinearDynamics(np.ones((2, 3)), B), r"A must have shape \[dx, dx\].*got shape \[2, 3\]"),
     (lambda: i2c.LinearDynamics(A, np.ones((3, 1))), r"B must have shape \[2, du\].*got shape \[3, 1\]"),
     (lambda: i2c.LinearDynamics(A, B, c=np.ones(3)), r"c must have shape \[2\] or \[T, 2\], got shape \[3\]"),
     (lambda: i2c.QuadraticCost(np.zeros(3), np.eye(2)), r"weight must have shape \[3, 3\].*got shape \[2, 2\]"),
     (lambda: i2c.QuadraticCost(np.zeros(2), np.eye(2), terminal_target=np.zeros(2), terminal_weight=np.eye(3)),
      r"terminal_weight must have shape \[2, 2\]"),
-    (lambda: _task(cost=i2c.QuadraticCost(np.zeros(4), np.eye(4))), r"dz = dx \+ du = 3 when h is None \(z = \[x; u\]\), got 4"),
+    (lambda: _task(cost=i2c.QuadraticCost(np.zeros(4), np.eye(4))),
+     r"dz = dx \+ du = 3 when h is None \(z = \[x; u\]\), got 4"),
     (lambda: _task(x0=i2c.Gaussian(np.zeros(3), np.eye(3))), r"x0 must have dimension 2.*got 3"),
     (lambda: _task(cost=i2c.QuadraticCost(np.zeros(3), np.eye(3), h=lambda x, u: x)),
      r"cost h must return shape \[1, 3\] for a batch of one, got shape \[1, 2\]"),

@@ -33,7 +33,7 @@ class ControlPriorFactor:
     affine: LinearGaussian | None
 
     @classmethod
-    def from_policy(cls, policy) -> "ControlPriorFactor":
+    def from_policy(cls, policy) -> ControlPriorFactor:
         stacked = policy.gaussian_prior()
         return cls(policy, None if stacked is None else LinearGaussian(*stacked))
 

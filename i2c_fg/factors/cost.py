@@ -9,8 +9,8 @@ forward belief of tau_t.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import gtsam
 import numpy as np
@@ -33,7 +33,7 @@ class CostFactor:
     affine: LinearGaussian | None
 
     @classmethod
-    def from_cost(cls, cost, horizon: int, dim_x: int, dim_u: int) -> "CostFactor":
+    def from_cost(cls, cost, horizon: int, dim_x: int, dim_u: int) -> CostFactor:
         targets, weights = cost.targets(horizon)
         m = WhitenedMeasurement.from_weights(np.asarray(targets), np.asarray(weights))
         affine = None

@@ -27,7 +27,7 @@ class DynamicsFactor:
     affine: LinearGaussian | None
 
     @classmethod
-    def from_dynamics(cls, dynamics, horizon: int, stochastic: bool = True) -> "DynamicsFactor":
+    def from_dynamics(cls, dynamics, horizon: int, stochastic: bool = True) -> DynamicsFactor:
         dx = dynamics.dim_x
         noise = np.asarray(dynamics.noise(horizon)) if stochastic else np.zeros((horizon, dx, dx))
         noise = np.ascontiguousarray(np.broadcast_to(noise, (horizon, dx, dx)))
@@ -39,9 +39,15 @@ class DynamicsFactor:
         return cls(dynamics, noise, affine)
 
     def function(self, t: int):
-        """g(tau [N, d]) = f_t(x, u)."""
+        """g(tau [N, d]) = f_t(x, u), carrying the model's Jacobian (g.jacobian) when it has one."""
         f, dx = self.dynamics, self.dynamics.dim_x
-        return lambda tau: f(tau[:, :dx], tau[:, dx:], t)
+
+        def g(tau):
+            return f(tau[:, :dx], tau[:, dx:], t)
+
+        jacobian = getattr(f, "jacobian", None)
+        g.jacobian = None if jacobian is None else (lambda tau: jacobian(tau[:, :dx], tau[:, dx:])[0])
+        return g
 
     def linearize(self, t: int, mean: np.ndarray, cov: np.ndarray, backend) -> LinearGaussian:
         """(F, c, Omega) of step t at the filtered belief N(mean, cov) of tau_t."""

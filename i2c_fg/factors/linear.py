@@ -11,7 +11,8 @@ instead, and its zero directions become hard constraints
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import gtsam
 import numpy as np
@@ -75,7 +76,7 @@ class WhitenedMeasurement(NamedTuple):
     log_pdet: np.ndarray
 
     @classmethod
-    def from_weights(cls, targets: np.ndarray, weights: np.ndarray) -> "WhitenedMeasurement":
+    def from_weights(cls, targets: np.ndarray, weights: np.ndarray) -> WhitenedMeasurement:
         """targets z* [T, dz], weights Theta [T, dz, dz] (PSD)."""
         from ..gaussian import whitener
 

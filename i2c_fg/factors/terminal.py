@@ -7,8 +7,8 @@ backend (the original research code lost it in its quadrature path).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import gtsam
 import numpy as np
@@ -27,7 +27,7 @@ class TerminalFactor:
     affine: LinearGaussian | None
 
     @classmethod
-    def from_cost(cls, cost, horizon: int) -> "TerminalFactor | None":
+    def from_cost(cls, cost, horizon: int) -> TerminalFactor | None:
         if not cost.has_terminal:
             return None
         m = WhitenedMeasurement.from_weights(cost.terminal_target[None], cost.terminal_weight[None])

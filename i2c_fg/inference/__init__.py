@@ -14,7 +14,8 @@ so that y = H x + b + N(0, Omega) reproduces the moments exactly.
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 

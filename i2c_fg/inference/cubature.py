@@ -8,14 +8,14 @@ centre point: wasted work, not done here.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
 from .quadrature import weighted_moments
 
 
-@lru_cache(maxsize=None)
+@cache
 def cubature_rule(d: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit points [2d, d] and equal weights [2d] (cached per dimension, read-only)."""
     xi = np.sqrt(d) * np.vstack([np.eye(d), -np.eye(d)])

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from itertools import product
 
 import numpy as np
@@ -20,7 +20,7 @@ from numpy.polynomial.hermite_e import hermegauss
 from .quadrature import weighted_moments
 
 
-@lru_cache(maxsize=None)
+@cache
 def gauss_hermite_rule(d: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit points [p^d, d] and normalised product weights [p^d] (cached)."""
     nodes, weights = hermegauss(degree)

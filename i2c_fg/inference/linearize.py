@@ -8,8 +8,8 @@ call of 2d + 1 points with steps h_i = step * max(1, |m_i|).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -13,7 +13,7 @@ V sqrt(Lambda) of a positive semi-definite P (exact, no jitter needed).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from scipy.linalg import lapack

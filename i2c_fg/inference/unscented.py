@@ -12,14 +12,14 @@ which is wrong whenever beta != a^2 - 1.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
 from .quadrature import weighted_moments
 
 
-@lru_cache(maxsize=None)
+@cache
 def unscented_rule(d: int, a: float, beta: float, kappa: float):
     """Unit points [2d+1, d], mean weights and covariance weights (cached)."""
     lam = a * a * (d + kappa) - d

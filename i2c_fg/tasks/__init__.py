@@ -7,7 +7,7 @@ argument it is not given).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from ..problem import Task
 from . import cartpole, double_cartpole, linear, pendulum

@@ -28,4 +28,16 @@ def chain_task(name, params, horizon, integrator, x0, x0_cov, noise, features, t
         settings["alpha_update"] = RatioLimitedAlpha(0.99, 1.01)
     limit = params.force_limit
     return Task(dynamics, cost, Gaussian(x0, x0_cov * np.eye(dx)), horizon, name=name, settings=settings,
-                action_limits=(np.array([-limit]), np.array([limit])), dt=params.dt, params=params)
+                action_limits=(np.array([-limit]), np.array([limit])), dt=params.dt, params=params,
+                success=partial(upright, poles=params.poles), state_names=state_names(params.poles),
+                action_names=(f"force command (x{params.gear:g} N)",))
+
+
+def state_names(poles: int) -> tuple[str, ...]:
+    angles = ["theta"] if poles == 1 else [f"theta{i + 1}" for i in range(poles)]
+    return ("x [m]", *(f"{a} [rad]" for a in angles), "xdot [m/s]", *(f"{a}dot [rad/s]" for a in angles))
+
+
+def upright(x: np.ndarray, poles: int, tol: float = 0.99) -> bool:
+    """Every pole angle has cos > tol at state x."""
+    return bool(np.all(np.cos(x[1: 1 + poles]) > tol))

@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .poles import PoleChainParams
 from ._chain_task import chain_task
+from .poles import PoleChainParams
 
 PARAMS = PoleChainParams(cart_mass=0.37, pole_masses=(0.127,), pole_lengths=(2 * 0.3365,), gravity=9.81,
                          gear=1.0, force_limit=5.0, dt=0.004, substeps=1)

@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .poles import PoleChainParams
 from ._chain_task import chain_task
+from .poles import PoleChainParams
 
 PARAMS = PoleChainParams(cart_mass=0.37, pole_masses=(0.127, 0.127), pole_lengths=(0.3365, 0.3365), gravity=9.81,
                          gear=3.0, force_limit=10.0, dt=0.008, substeps=1)

@@ -51,4 +51,5 @@ def make(horizon: int = 60, noise_cov: np.ndarray | None = None, x0_cov: float =
         terminal_weight=np.diag([10.0, 10.0]),
     )
     return Task(dynamics, cost, Gaussian(np.array([5.0, 5.0]), x0_cov * np.eye(2)), horizon, name="linear",
-                settings=dict(SETTINGS))
+                settings=dict(SETTINGS), success=lambda x: bool(np.linalg.norm(x - GOAL) < 0.1),
+                state_names=("x1", "x2"), action_names=("u",))

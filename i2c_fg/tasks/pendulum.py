@@ -82,4 +82,6 @@ def make(horizon: int = 100, seed: int = 0, noise: float = 1e-5) -> Task:
         "iterations": 200,
     }
     return Task(dyn, cost, Gaussian(np.array([np.pi, 0.0]), 1e-5 * np.eye(2)), horizon, name="pendulum",
-                settings=settings, action_limits=(np.array([-U_MAX]), np.array([U_MAX])), dt=DT)
+                settings=settings, action_limits=(np.array([-U_MAX]), np.array([U_MAX])), dt=DT,
+                success=lambda x: bool(np.cos(x[0]) > 0.99 and abs(x[1]) < 0.5),
+                state_names=("theta [rad]", "thetadot [rad/s]"), action_names=("torque [Nm]",))

@@ -155,9 +155,10 @@ class PoleChainParams:
                     f'<inertia ixx="{ixx:.17g}" ixy="0" ixz="0" iyy="{iyy:.17g}" iyz="0" izz="{izz:.17g}"/>'
                     f'</inertial>')
 
-        links = [f'<link name="rail">{inertial(1.0, 1.0, 1.0, 1.0)}</link>',
+        links = [f'<link name="rail">{inertial(1.0, 1.0, 1.0, 1.0)}<visual><geometry><box size="6 0.02 0.02"/>'
+                 '</geometry><material name="rail"><color rgba="0.5 0.5 0.5 1"/></material></visual></link>',
                  f'<link name="cart">{inertial(self.cart_mass, 1e-3, 1e-3, 1e-3)}'
-                 '<visual><geometry><box size="0.12 0.08 0.06"/></geometry>'
+                 '<visual><geometry><box size="0.16 0.1 0.08"/></geometry>'
                  '<material name="cart"><color rgba="0.2 0.4 0.8 1"/></material></visual></link>']
         joints = ['<joint name="cart_slider" type="prismatic"><parent link="rail"/><child link="cart"/>'
                   '<axis xyz="1 0 0"/><limit lower="-1000" upper="1000" effort="1000" velocity="1000"/></joint>']
@@ -165,7 +166,7 @@ class PoleChainParams:
         for i, (m, L, J) in enumerate(zip(self.pole_masses, self.pole_lengths, self.inertia)):
             name = f"pole{i + 1}"
             links.append(f'<link name="{name}">{inertial(m, J, J, 1e-9, L / 2)}'
-                         f'<visual><origin xyz="0 0 {L / 2:.17g}"/><geometry><cylinder radius="0.01" '
+                         f'<visual><origin xyz="0 0 {L / 2:.17g}"/><geometry><cylinder radius="0.02" '
                          f'length="{L:.17g}"/></geometry><material name="pole{i}"><color rgba="0.9 0.4 0.1 1"/>'
                          f'</material></visual></link>')
             joints.append(f'<joint name="{name}_hinge" type="continuous"><parent link="{parent}"/>'
