@@ -1,6 +1,7 @@
 """The ``i2c-fg`` command.
 
-    i2c-fg solve TASK [--inference NAME] [--iterations N] [--controller MODE] [--out DIR] [--seed S] [--quiet]
+    i2c-fg solve TASK [--inference NAME] [--iterations N] [--horizon T] [--controller MODE] [--out DIR] [--seed S]
+                      [--quiet]
     i2c-fg tasks
 
 ``solve`` runs EM on a registered task with per-iteration progress (iteration,
@@ -48,6 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--inference", default=None, help=f"inference backend: {', '.join(sorted(BACKENDS))} "
                        "(default: the task's recommendation)")
     solve.add_argument("--iterations", type=int, default=None, help="EM iterations (default: the task's)")
+    solve.add_argument("--horizon", type=int, default=None, help="time steps (default: the task's)")
     solve.add_argument("--controller", default=None, choices=sorted(CONTROLLERS),
                        help="control prior update between iterations (default: the task's)")
     solve.add_argument("--out", type=Path, default=None, help="directory for plots, arrays and summary.json")
@@ -75,12 +77,17 @@ def solve(args) -> dict:
         raise UsageError(f"unknown task {args.task!r}; available: {', '.join(task_registry.names())}")
     if args.iterations is not None and args.iterations < 1:
         raise UsageError(f"--iterations must be >= 1, got {args.iterations}")
+    if args.horizon is not None and args.horizon < 1:
+        raise UsageError(f"--horizon must be >= 1, got {args.horizon}")
     if args.inference is not None and args.inference not in BACKENDS:
         raise UsageError(f"--inference must be one of {', '.join(sorted(BACKENDS))}, got {args.inference!r}")
     _check_out(args.out)
 
     maker = task_registry._REGISTRY[args.task]
-    task = maker(seed=args.seed) if "seed" in inspect.signature(maker).parameters else maker()
+    options = {"seed": args.seed} if "seed" in inspect.signature(maker).parameters else {}
+    if args.horizon is not None:
+        options["horizon"] = args.horizon
+    task = maker(**options)
     solver = I2C(task, inference=args.inference, controller=args.controller)
     result = solver.fit(iterations=args.iterations, progress=not args.quiet)
     post = result.posterior

@@ -218,50 +218,66 @@ class I2C:
         self.graph = ControlGraph.from_task(task, self.prior, self.alpha, stochastic=bool(stochastic))
 
     def fit(self, iterations: int | None = None, progress: bool = False, tol: float | None = None,
-            callback: Callable[[int, Posterior, float], None] | None = None) -> I2CResult:
+            callback: Callable[[int, Posterior, float], None] | None = None, refine: int | None = None) -> I2CResult:
         """Run EM for ``iterations`` iterations (fewer when the relative change of
-        the expected cost falls below ``tol``). ``progress`` prints one line per
+        the expected cost falls below ``tol``), then ``refine`` iterations with the
+        feedback controller and alpha held fixed. ``progress`` prints one line per
         iteration to stderr; ``callback(i, posterior, alpha)`` is called after each.
+        iterations and refine default to the task's settings (else 50 and 0).
+
+        The refinement is posterior policy iteration started from the last posterior
+        controller: its penalty is centred on the current controller, so the plan
+        barely moves while the gains converge towards their unregularised values.
+        It matters after open-loop or expert EM, whose priors keep shrinking the gains
+        (measured on the double cart-pole: the executed feedback policy falls over after
+        120 expert iterations, and ends upright in every noisy rollout after 10 more
+        refining ones, at the planned cost).
 
         Raises NumericalError naming the iteration and time step when a covariance
         loses definiteness or a value becomes non-finite; its ``result`` holds the
         last successful iterate.
         """
-        iterations = self.task.settings.get("iterations", 50) if iterations is None else iterations
-        iterations = _checks.positive_int("iterations", iterations)
+        settings = self.task.settings
+        iterations = _checks.positive_int("iterations", settings.get("iterations", 50) if iterations is None
+                                          else iterations)
+        refine = _checks.positive_int("refine", settings.get("refine", 0) if refine is None else refine, minimum=0)
         if tol is not None:
             tol = _checks.positive_float("tol", tol)
         graph, prior = self.graph, self.prior
         alpha = self.alpha_update.start(self.alpha, graph.with_prior(prior, self.alpha), self.backend)
         records: list[tuple[float, float, float, float]] = []
         result = None
-        for i in range(iterations):
-            start = time.perf_counter()
-            try:
-                graph = graph.with_prior(prior, alpha)
-                posterior, _ = estep(graph, self.backend, self.smoother)
-                if not np.isfinite(posterior.total_cost):
-                    raise NumericalError("non-finite expected cost in the posterior")
-                new_alpha = self.alpha_update.update(alpha, posterior)
-                new_prior = CONTROLLERS[self.controller](posterior, prior)
-                policy = posterior.policy()
-            except NumericalError as error:
-                raise error.at_iteration(i, result) from error
-            except np.linalg.LinAlgError as error:
-                raise NumericalError(str(error)).at_iteration(i, result) from error
-            elapsed = time.perf_counter() - start
-            records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed))
-            result = I2CResult(policy, posterior, _history(records), new_alpha, new_prior)
-            if progress:
-                print(f"iter {i + 1:4d}/{iterations}  cost {posterior.total_cost:12.6g}  alpha {alpha:10.4g}  "
-                      f"log p(z*) {posterior.log_likelihood:12.6g}  {1e3 * elapsed:8.2f} ms", file=sys.stderr)
-            if callback is not None:
-                callback(i, posterior, alpha)
-            if tol is not None and len(records) > 1:
-                previous = records[-2][1]
-                if abs(posterior.total_cost - previous) <= tol * max(abs(previous), 1e-300):
-                    break
-            alpha, prior = new_alpha, new_prior
+        total = iterations + refine
+        phases = [(iterations, self.controller, self.alpha_update, ""), (refine, "feedback", FixedAlpha(), " refine")]
+        for count, controller, alpha_update, tag in phases:
+            for _ in range(count):
+                i = len(records)
+                start = time.perf_counter()
+                try:
+                    graph = graph.with_prior(prior, alpha)
+                    posterior, _ = estep(graph, self.backend, self.smoother)
+                    if not np.isfinite(posterior.total_cost):
+                        raise NumericalError("non-finite expected cost in the posterior")
+                    new_alpha = alpha_update.update(alpha, posterior)
+                    new_prior = CONTROLLERS[controller](posterior, prior)
+                    policy = posterior.policy()
+                except NumericalError as error:
+                    raise error.at_iteration(i, result) from error
+                except np.linalg.LinAlgError as error:
+                    raise NumericalError(str(error)).at_iteration(i, result) from error
+                elapsed = time.perf_counter() - start
+                records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed))
+                result = I2CResult(policy, posterior, _history(records), new_alpha, new_prior)
+                if progress:
+                    print(f"iter {i + 1:4d}/{total}  cost {posterior.total_cost:12.6g}  alpha {alpha:10.4g}  "
+                          f"log p(z*) {posterior.log_likelihood:12.6g}  {1e3 * elapsed:8.2f} ms{tag}", file=sys.stderr)
+                if callback is not None:
+                    callback(i, posterior, alpha)
+                alpha, prior = new_alpha, new_prior
+                if tol is not None and len(records) > 1 and not tag:
+                    previous = records[-2][1]
+                    if abs(posterior.total_cost - previous) <= tol * max(abs(previous), 1e-300):
+                        break
         return result
 
 
