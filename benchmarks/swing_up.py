@@ -53,13 +53,17 @@ def main() -> None:
     for name in ("cartpole", "double_cartpole"):
         task = i2c.tasks.make(name)
         for label, (backend, points) in backends.items():
-            first = []
+            first: list[int] = []
+
+            def record(i, posterior, alpha, first=first, task=task):
+                if not first and task.success(posterior.terminal.mean):
+                    first.append(i)
+
             solver = i2c.I2C(task, inference=backend)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 try:
-                    result = solver.fit(callback=lambda i, p, a: first.append(i) if not first and
-                                        task.success(p.terminal.mean) else None)
+                    result = solver.fit(callback=record)
                 except i2c.NumericalError as error:
                     print(f"| {name} | {label} | failed: {error} |")
                     continue

@@ -121,7 +121,7 @@ def test_linearize_uses_the_models_jacobian_when_given():
     from i2c_fg.tasks import pendulum
 
     def jacobian(x, u):
-        theta, thetadot = x[:, 0], x[:, 1]
+        theta = x[:, 0]
         dt, a = pendulum.DT, 1.5 * pendulum.G / pendulum.LENGTH
         saturated = np.abs(u[:, 0]) > pendulum.U_MAX
         dacc = np.stack([a * np.cos(theta), np.full_like(theta, -pendulum.DAMPING),
