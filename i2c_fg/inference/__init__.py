@@ -14,6 +14,7 @@ so that y = H x + b + N(0, Omega) reproduces the moments exactly.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Protocol
 
@@ -65,7 +66,7 @@ def statistical_linearization(backend: MomentMatcher, g: Callable[[np.ndarray], 
         mu_y, S_y, C_xy = backend.moments(g, m, P)
     except NumericalError as error:
         raise NumericalError(f"{factor} factor: {error.detail}", time_step=t) from error
-    if not (np.all(np.isfinite(mu_y)) and np.all(np.isfinite(S_y)) and np.all(np.isfinite(C_xy))):
+    if not math.isfinite(float(mu_y.sum() + S_y.sum() + C_xy.sum())):
         raise NumericalError(f"{factor} factor: non-finite moments", time_step=t)
     try:
         HT = psd_solve(P, C_xy)

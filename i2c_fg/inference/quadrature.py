@@ -13,6 +13,7 @@ V sqrt(Lambda) of a positive semi-definite P (exact, no jitter needed).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -43,7 +44,7 @@ def evaluate(g: Callable[[np.ndarray], np.ndarray], X: np.ndarray) -> np.ndarray
     if Y.ndim != 2 or Y.shape[0] != X.shape[0]:
         raise NumericalError(f"function returned shape {list(Y.shape)} for {X.shape[0]} points, "
                              f"expected [{X.shape[0]}, dy]")
-    if not np.all(np.isfinite(Y)):
+    if not math.isfinite(float(Y.sum())):
         raise NumericalError(f"function returned non-finite values at {int(np.sum(~np.isfinite(Y).all(1)))} "
                              f"of {X.shape[0]} points")
     return Y

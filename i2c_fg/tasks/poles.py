@@ -53,6 +53,9 @@ class PoleChainParams:
             raise ValueError(f"every mass, length, gravity, gear, force limit and dt must be > 0, got {values}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
             raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        # derived once: the model is called for every point set of every time step
+        object.__setattr__(self, "_ab", self._coefficients())
+        object.__setattr__(self, "_total_mass", self.cart_mass + sum(self.pole_masses))
 
     # ---- derived constants -----------------------------------------------------------------
     @property
@@ -95,11 +98,11 @@ class PoleChainParams:
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q) for q [N, n+1] -> [N, n+1, n+1]."""
-        a, b = self._coefficients()
+        a, b = self._ab
         theta = q[:, 1:]
         n = self.poles
         M = np.empty((q.shape[0], n + 1, n + 1))
-        M[:, 0, 0] = self.cart_mass + sum(self.pole_masses)
+        M[:, 0, 0] = self._total_mass
         M[:, 0, 1:] = a * np.cos(theta)
         M[:, 1:, 0] = M[:, 0, 1:]
         M[:, 1:, 1:] = b * np.cos(theta[:, :, None] - theta[:, None, :])
@@ -107,7 +110,7 @@ class PoleChainParams:
 
     def bias(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """h(q, qdot) + G(q): [N, n+1]."""
-        a, b = self._coefficients()
+        a, b = self._ab
         theta, omega = q[:, 1:], qd[:, 1:]
         out = np.empty_like(q)
         out[:, 0] = -np.sum(a * np.sin(theta) * omega**2, axis=1)
