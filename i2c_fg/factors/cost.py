@@ -60,6 +60,18 @@ class CostFactor:
         """E_q[C_t] under the marginals N(mean_t, cov_t) of tau_t: [T] (cost units)."""
         if self.affine is not None:
             return self.measurement.expected_cost(self.affine, mean, cov)
+        rule = getattr(backend, "rule", None)
+        if rule is not None:  # point-set backends: every step in one batched call of h
+            from ..inference.quadrature import expected_squared_distance
+
+            dx, E, h = self.dim_x, self.measurement.E, self.h
+
+            def g_all(X):
+                T, n, d = X.shape
+                Z = np.asarray(h(X[..., :dx].reshape(T * n, dx), X[..., dx:].reshape(T * n, d - dx)))
+                return np.einsum("trz,tnz->tnr", E, Z.reshape(T, n, -1))
+
+            return expected_squared_distance(g_all, self.measurement.target, mean, cov, *rule(mean.shape[1]))
         lins = [self.linearize(t, mean[t], cov[t], backend) for t in range(mean.shape[0])]
         lin = LinearGaussian(*(np.stack(parts) for parts in zip(*lins)))
         return self.measurement.expected_cost(lin, mean, cov)

@@ -29,6 +29,10 @@ def cubature_rule(d: int) -> tuple[np.ndarray, np.ndarray]:
 class Cubature:
     """Spherical cubature moment matching (2d evaluations per call)."""
 
+    def rule(self, d: int):
+        """Unit points and (mean, covariance) weights for dimension d."""
+        xi, w = cubature_rule(d)
+        return xi, w, w
+
     def moments(self, g, m, P):
-        xi, w = cubature_rule(m.shape[0])
-        return weighted_moments(g, m, P, xi, w, w)
+        return weighted_moments(g, m, P, *self.rule(m.shape[0]))

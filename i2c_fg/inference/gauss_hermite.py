@@ -53,5 +53,9 @@ class GaussHermite:
         if n > self.max_points:
             warnings.warn(f"Gauss-Hermite degree {self.degree} in {d} dimensions evaluates {n} points per call "
                           f"(max_points={self.max_points})", RuntimeWarning, stacklevel=2)
+        return weighted_moments(g, m, P, *self.rule(d))
+
+    def rule(self, d: int):
+        """Unit points and (mean, covariance) weights for dimension d."""
         xi, w = gauss_hermite_rule(d, int(self.degree))
-        return weighted_moments(g, m, P, xi, w, w)
+        return xi, w, w

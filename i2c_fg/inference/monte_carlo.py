@@ -48,6 +48,10 @@ class MonteCarlo:
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise ValueError(f"MonteCarlo seed must be an integer, got {self.seed!r}")
 
+    def rule(self, d: int):
+        """Unit points and (mean, covariance) weights for dimension d."""
+        xi, w = monte_carlo_rule(d, int(self.samples), int(self.seed))
+        return xi, w, w
+
     def moments(self, g, m, P):
-        xi, w = monte_carlo_rule(m.shape[0], int(self.samples), int(self.seed))
-        return weighted_moments(g, m, P, xi, w, w)
+        return weighted_moments(g, m, P, *self.rule(m.shape[0]))

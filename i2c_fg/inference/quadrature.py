@@ -59,3 +59,28 @@ def weighted_moments(g: Callable[[np.ndarray], np.ndarray], m: np.ndarray, P: np
     dY = Y - mu
     wdY = w_c[:, None] * dY
     return mu, 0.5 * (dY.T @ wdY + wdY.T @ dY), dX.T @ wdY
+
+
+def batched_sqrt_cov(P: np.ndarray) -> np.ndarray:
+    """Square roots of a stack of covariances [T, d, d] (Cholesky, eigen-root where that fails)."""
+    try:
+        return np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return np.stack([sqrt_cov(p) for p in P])
+
+
+def expected_squared_distance(g_all: Callable[[np.ndarray], np.ndarray], target: np.ndarray, M: np.ndarray,
+                              P: np.ndarray, xi: np.ndarray, w_m: np.ndarray, w_c: np.ndarray) -> np.ndarray:
+    """E ||target_t - g_t(x)||^2 under x ~ N(M_t, P_t) for all t at once, = ||target_t - mu_t||^2 + tr S_t.
+
+    g_all maps points [T, n, d] to [T, n, dy] in one call; target [T, dy]; M [T, d]; P [T, d, d].
+    """
+    X = M[:, None, :] + np.einsum("nd,ted->tne", xi, batched_sqrt_cov(P))
+    Y = np.asarray(g_all(X), dtype=np.float64)
+    if not math.isfinite(float(Y.sum())):
+        bad = int(np.argmin(np.isfinite(Y).all(axis=(1, 2))))
+        raise NumericalError("function returned non-finite values at the smoothed belief", time_step=bad)
+    mu = np.einsum("n,tny->ty", w_m, Y)
+    dev = Y - mu[:, None, :]
+    e = target - mu
+    return np.einsum("ty,ty->t", e, e) + np.einsum("n,tny,tny->t", w_c, dev, dev)

@@ -51,6 +51,9 @@ class Unscented:
         if not (np.isfinite(self.beta) and np.isfinite(self.kappa)):
             raise ValueError(f"Unscented beta and kappa must be finite, got {self.beta!r}, {self.kappa!r}")
 
+    def rule(self, d: int):
+        """Unit points and (mean, covariance) weights for dimension d."""
+        return unscented_rule(d, float(self.alpha), float(self.beta), float(self.kappa))
+
     def moments(self, g, m, P):
-        xi, w_m, w_c = unscented_rule(m.shape[0], float(self.alpha), float(self.beta), float(self.kappa))
-        return weighted_moments(g, m, P, xi, w_m, w_c)
+        return weighted_moments(g, m, P, *self.rule(m.shape[0]))
