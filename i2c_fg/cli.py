@@ -3,6 +3,7 @@
     i2c-fg solve TASK [--inference NAME] [--iterations N] [--horizon T] [--controller MODE] [--out DIR] [--seed S]
                       [--quiet]
     i2c-fg tasks
+    i2c-fg study inference [--quick] [--out DIR]
 
 ``solve`` runs EM on a registered task with per-iteration progress (iteration,
 expected cost, alpha, time), rolls the posterior feedback policy out from the mean
@@ -56,6 +57,10 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
     solve.add_argument("--quiet", action="store_true", help="no per-iteration progress lines")
     sub.add_parser("tasks", help="list the registered tasks")
+    study = sub.add_parser("study", help="run a reproducible study (figures, CSV and Markdown tables)")
+    study.add_argument("name", choices=["inference"], help="inference: Gauss-Hermite against cubature and the rest")
+    study.add_argument("--quick", action="store_true", help="a small version (minutes less; used by the tests)")
+    study.add_argument("--out", type=Path, default=Path("out/inference_study"), help="output directory")
     return parser
 
 
@@ -197,6 +202,13 @@ def main(argv: list[str] | None = None) -> int:
             for name in task_registry.names():
                 task = task_registry.make(name)
                 print(f"{name:16s} dx={task.dim_x} du={task.dim_u} T={task.horizon}")
+            return 0
+        if args.command == "study":
+            _check_out(args.out)
+            from .studies import inference as inference_study
+
+            inference_study.run(args.out, quick=args.quick)
+            print(f"wrote {', '.join(sorted(p.name for p in args.out.iterdir()))} to {args.out}")
             return 0
         solve(args)
         return 0

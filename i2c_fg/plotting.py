@@ -102,3 +102,38 @@ def gif(frames, path, fps: int = 20) -> None:
 
     images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True)
+
+
+def moment_ellipses(samples: np.ndarray, truth, fits: dict, show: Sequence[str]):
+    """The paper's figure: samples of g(x) and each method's 2-sigma ellipse against the truth."""
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ax.scatter(samples[:, 0], samples[:, 1], s=2, alpha=0.25, color="0.5", label="samples")
+    angles = np.linspace(0, 2 * np.pi, 200)
+    circle = np.stack([np.cos(angles), np.sin(angles)])
+    for i, (label, (mean, cov)) in enumerate([("Monte Carlo truth", truth)] + [(k, fits[k]) for k in show]):
+        ellipse = mean[:, None] + 2 * np.linalg.cholesky(cov) @ circle
+        ax.plot(ellipse[0], ellipse[1], "--" if i == 0 else "-", color="k" if i == 0 else f"C{i - 1}", label=label)
+        ax.plot(*mean, "x", color="k" if i == 0 else f"C{i - 1}")
+    ax.set_xlabel("y1")
+    ax.set_ylabel("y2")
+    ax.legend(fontsize=7)
+    ax.set_aspect("equal", adjustable="datalim")
+    fig.tight_layout()
+    return fig
+
+
+def propagation_errors(rows: list[dict]):
+    """Covariance error relative to the truth over sigma, one panel per (steps, state)."""
+    keys = sorted({(r["steps"], r["state"]) for r in rows})
+    fig, axes = plt.subplots(2, len(keys) // 2, figsize=(4 * (len(keys) // 2), 6), squeeze=False, sharex=True)
+    for ax, (steps, state) in zip(axes.ravel(), keys):
+        sel = [r for r in rows if r["steps"] == steps and r["state"] == state]
+        for i, method in enumerate(dict.fromkeys(r["method"] for r in sel)):
+            pts = [(r["sigma"], r["relative_cov_error"]) for r in sel if r["method"] == method]
+            ax.loglog(*zip(*pts), "o-", color=f"C{i}", label=method, markersize=3)
+        ax.set_title(f"{state}, {steps} step{'s' if steps > 1 else ''}", fontsize=9)
+        ax.set_xlabel("sigma")
+        ax.set_ylabel("relative covariance error")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig

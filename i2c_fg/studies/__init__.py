@@ -1,0 +1,1 @@
+"""Reproducible studies (run by ``i2c-fg study NAME``; they write figures and tables)."""

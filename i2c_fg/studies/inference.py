@@ -1,0 +1,301 @@
+"""The inference-backend study: Gauss-Hermite against cubature (and the rest), accuracy and cost.
+
+Four parts, each writing a figure (PNG) and a table (CSV), summarised in ``summary.md``:
+
+1. ``moments_2d``: moments of the paper's 2-D example, g(x) = [sin(1.5 x_2 + 1) + 0.1 x_1,
+   cos(1.5 x_2 + 1) + 0.1 x_1] under x ~ N(0, R(pi/4) diag(0.5, 0.05) R(pi/4)^T), by every backend,
+   against a large plain Monte Carlo ground truth: mean and covariance errors (Frobenius), the KL
+   divergence KL(truth || fit) of the Gaussian fits, function evaluations and time.
+2. ``propagation``: one-step and ten-step propagation of beliefs N(tau_0, sigma^2 I) through the
+   double cart-pole dynamics from the upright, hanging and a mid-swing state, over sigma.
+3. ``control``: i2c on the double cart-pole with each backend: expected cost per EM iteration,
+   final planned cost, PyBullet rollout cost and success, time per iteration (normalised to
+   linearisation, next to the paper's ratios).
+4. ``alpha``: fixed alpha values against the ratio-limited closed-form update.
+
+``quick=True`` shrinks every part (fewer samples, sigmas, iterations; no Gauss-Hermite(4) in
+the control part) so the study runs inside the test suite.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .. import inference
+from ..em import I2C, FixedAlpha, RatioLimitedAlpha
+from ..evaluate import evaluate
+from ..tasks import make
+
+#: Time per iteration relative to iLQR in the paper's table; divided by linearisation's 0.35 here.
+PAPER_TIME_RATIOS = {"linearize": 0.35, "cubature": 0.03, "gauss_hermite(4)": 0.69}
+
+
+# ---- part 1: the paper's 2-D example ---------------------------------------------------------
+
+def example_belief() -> tuple[np.ndarray, np.ndarray]:
+    c = s = np.sqrt(0.5)
+    R = np.array([[c, -s], [s, c]])
+    return np.zeros(2), R @ np.diag([0.5, 0.05]) @ R.T
+
+
+def example_function(x: np.ndarray) -> np.ndarray:
+    phase = 1.5 * x[:, 1] + 1.0
+    return np.stack([np.sin(phase) + 0.1 * x[:, 0], np.cos(phase) + 0.1 * x[:, 0]], axis=1)
+
+
+def monte_carlo_truth(g, m, P, samples: int, seed: int, chunk: int = 1_000_000):
+    """Plain Monte Carlo mean and covariance of g(x), in chunks (Welford-free: sums of centred chunks)."""
+    rng = np.random.default_rng(seed)
+    L = np.linalg.cholesky(P)
+    n, mean, M2 = 0, None, None
+    for start in range(0, samples, chunk):
+        size = min(chunk, samples - start)
+        y = g(m + rng.standard_normal((size, m.shape[0])) @ L.T)
+        cm = y.mean(0)
+        c2 = (y - cm).T @ (y - cm)
+        if mean is None:
+            n, mean, M2 = size, cm, c2
+        else:  # combine chunk statistics (Chan et al.)
+            delta = cm - mean
+            total = n + size
+            mean = mean + delta * size / total
+            M2 = M2 + c2 + np.outer(delta, delta) * n * size / total
+            n = total
+    return mean, M2 / (n - 1)
+
+
+def gaussian_kl(m0, S0, m1, S1) -> float:
+    """KL(N(m0, S0) || N(m1, S1))."""
+    k = m0.shape[0]
+    L1 = np.linalg.cholesky(S1)
+    A = np.linalg.solve(L1, np.linalg.cholesky(S0))
+    d = np.linalg.solve(L1, m1 - m0)
+    logdet = 2 * (np.log(np.diag(L1)).sum() - np.log(np.diag(np.linalg.cholesky(S0))).sum())
+    return float(0.5 * (np.sum(A**2) + d @ d - k + logdet))
+
+
+def _timed(fn, repeats: int = 5):
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return out, float(np.median(times))
+
+
+def _counted(g):
+    calls = []
+
+    def counted(x):
+        calls.append(x.shape[0])
+        return g(x)
+
+    return counted, calls
+
+
+def moments_2d(quick: bool) -> tuple[list[dict], dict]:
+    m, P = example_belief()
+    truth_samples = 10**6 if quick else 10**7
+    truth = monte_carlo_truth(example_function, m, P, truth_samples, seed=12345)
+    methods = {"linearize": inference.Linearize(), "cubature": inference.Cubature(),
+               "unscented(1,2,0)": inference.Unscented(1.0, 2.0, 0.0)}
+    methods.update({f"gauss_hermite({p})": inference.GaussHermite(p) for p in range(2, 7)})
+    methods.update({f"monte_carlo(1e{k})": inference.MonteCarlo(10**k, seed=k) for k in range(2, 6)})
+    rows, fits = [], {}
+    for name, backend in methods.items():
+        g, calls = _counted(example_function)
+        (mean, cov, _), seconds = _timed(lambda b=backend, g=g: b.moments(g, m, P))
+        rows.append({"method": name, "evaluations": calls[-1], "mean_error": float(np.linalg.norm(mean - truth[0])),
+                     "cov_error": float(np.linalg.norm(cov - truth[1])),
+                     "kl": gaussian_kl(truth[0], truth[1], mean, cov), "time_us": 1e6 * seconds})
+        fits[name] = (mean, cov)
+    rng = np.random.default_rng(0)
+    samples = example_function(m + rng.standard_normal((5000, 2)) @ np.linalg.cholesky(P).T)
+    return rows, {"truth": truth, "fits": fits, "samples": samples, "truth_samples": truth_samples}
+
+
+# ---- part 2: propagation through the double cart-pole dynamics -----------------------------------
+
+STATES = {
+    "upright": np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+    "hanging": np.array([0.0, np.pi, np.pi, 0.0, 0.0, 0.0]),
+    "mid-swing": np.array([0.3, np.pi / 2, np.pi / 3, 1.0, 3.0, -2.0]),
+}
+
+
+def _propagation_function(task, steps: int):
+    dx = task.dim_x
+
+    def g(tau):
+        x, u = tau[:, :dx], tau[:, dx:]
+        for t in range(steps):
+            x = task.dynamics(x, u, t)
+        return x
+
+    return g
+
+
+def propagation(quick: bool) -> list[dict]:
+    task = make("double_cartpole")
+    sigmas = np.logspace(-3, np.log10(0.3), 3 if quick else 7)
+    samples = 20_000 if quick else 200_000
+    backends = {"linearize": inference.Linearize(), "cubature": inference.Cubature(),
+                "unscented(1,2,0)": inference.Unscented(1.0, 2.0, 0.0), "gauss_hermite(3)": inference.GaussHermite(3)}
+    if not quick:
+        backends["gauss_hermite(4)"] = inference.GaussHermite(4)
+    rows = []
+    for steps in (1, 10):
+        g = _propagation_function(task, steps)
+        for state_name, x in STATES.items():
+            m = np.concatenate([x, [0.0]])
+            for sigma in sigmas:
+                P = sigma**2 * np.eye(7)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    truth = monte_carlo_truth(g, m, P, samples, seed=7)
+                    scale = max(np.linalg.norm(truth[1]), 1e-300)
+                    for name, backend in backends.items():
+                        counted, calls = _counted(g)
+                        (mean, cov, _), seconds = _timed(lambda b=backend, f=counted, m=m, P=P: b.moments(f, m, P),
+                                                         repeats=2)
+                        rows.append({"steps": steps, "state": state_name, "sigma": float(sigma), "method": name,
+                                     "evaluations": calls[-1], "mean_error": float(np.linalg.norm(mean - truth[0])),
+                                     "cov_error": float(np.linalg.norm(cov - truth[1])),
+                                     "relative_cov_error": float(np.linalg.norm(cov - truth[1]) / scale),
+                                     "time_ms": 1e3 * seconds / steps})
+    return rows
+
+
+# ---- part 3 and 4: control -----------------------------------------------------------------------------------
+
+def control(quick: bool) -> tuple[list[dict], dict]:
+    task = make("double_cartpole")
+    iterations = 12 if quick else task.settings["iterations"]
+    backends = {"linearize": inference.Linearize(), "cubature": inference.Cubature(),
+                "unscented(1,2,0)": inference.Unscented(1.0, 2.0, 0.0), "gauss_hermite(3)": inference.GaussHermite(3)}
+    if not quick:
+        backends["gauss_hermite(4)"] = inference.GaussHermite(4, max_points=20_000)
+    rows, histories = [], {}
+    for name, backend in backends.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            result = I2C(task, inference=backend).fit(iterations=iterations)
+            ev = evaluate(task, result.policy, rollouts=3 if quick else 20, seed=0, plant="pybullet")
+        histories[name] = result.history
+        rows.append({"method": name, "iterations": result.history.iterations,
+                     "time_per_iteration_s": float(np.median(result.history.time)),
+                     "planned_cost": result.posterior.total_cost, "plant_cost_median": float(np.median(ev.costs)),
+                     "plant_success": float(np.mean([task.success(s[-1]) for s in ev.states]))})
+    base = next(r["time_per_iteration_s"] for r in rows if r["method"] == "linearize")
+    for r in rows:
+        r["time_vs_linearize"] = r["time_per_iteration_s"] / base
+        paper = PAPER_TIME_RATIOS.get(r["method"])
+        r["paper_time_vs_linearize"] = paper / PAPER_TIME_RATIOS["linearize"] if paper else ""  # not in the paper
+    return rows, histories
+
+
+def alpha_strategies(quick: bool) -> tuple[list[dict], dict]:
+    task = make("double_cartpole")
+    iterations = 12 if quick else task.settings["iterations"]
+    strategies = {"EM (ratio-limited closed form)": (20.0, RatioLimitedAlpha(0.99, 1.01))}
+    strategies.update({f"fixed {a:g}": (a, FixedAlpha()) for a in ((5.0, 20.0) if quick else (5.0, 20.0, 50.0, 100.0))})
+    rows, histories = [], {}
+    for name, (alpha, update) in strategies.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            try:
+                result = I2C(task, inference="cubature", alpha=alpha, alpha_update=update).fit(iterations=iterations)
+            except Exception as error:  # a fixed alpha can diverge: that is a result of the study
+                rows.append({"strategy": name, "final_alpha": alpha, "planned_cost": float("nan"),
+                             "failed": str(error)})
+                continue
+        histories[name] = result.history
+        rows.append({"strategy": name, "final_alpha": float(result.alpha), "planned_cost": result.posterior.total_cost,
+                     "failed": ""})
+    return rows, histories
+
+
+# ---- outputs ------------------------------------------------------------------------------------------------
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _markdown(rows: list[dict], columns: list[str]) -> str:
+    def cell(v):
+        if isinstance(v, float):
+            return f"{v:.3g}" if v == v else "-"
+        return str(v) if v != "" else "-"
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(r[c]) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def run(out: Path, quick: bool = False, progress: bool = True) -> dict:
+    """Run the whole study and write figures, CSV tables and summary.md to ``out``; return the tables."""
+    from .. import plotting
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    say = print if progress else (lambda *a, **k: None)
+    tables = {}
+    say("1/4 moments of the 2-D example")
+    tables["moments_2d"], extra = moments_2d(quick)
+    plotting.save(plotting.moment_ellipses(extra["samples"], extra["truth"], extra["fits"],
+                                           ["linearize", "cubature", "gauss_hermite(4)", "monte_carlo(1e3)"]),
+                  out / "moments_2d.png")
+    say("2/4 propagation through the double cart-pole dynamics")
+    tables["propagation"] = propagation(quick)
+    plotting.save(plotting.propagation_errors(tables["propagation"]), out / "propagation.png")
+    say("3/4 i2c on the double cart-pole per backend")
+    tables["control"], histories = control(quick)
+    plotting.save(plotting.curves(np.arange(1, max(h.iterations for h in histories.values()) + 1),
+                                  {k: _pad(h.cost, max(h.iterations for h in histories.values()))
+                                   for k, h in histories.items()},
+                                  "EM iteration", "expected cost", logy=True, title="double cart-pole"),
+                  out / "convergence.png")
+    say("4/4 fixed alpha against EM alpha")
+    tables["alpha"], alpha_histories = alpha_strategies(quick)
+    n = max((h.iterations for h in alpha_histories.values()), default=1)
+    plotting.save(plotting.curves(np.arange(1, n + 1), {k: _pad(h.cost, n) for k, h in alpha_histories.items()},
+                                  "EM iteration", "expected cost", logy=True, title="alpha strategy (cubature)"),
+                  out / "alpha.png")
+    for name, rows in tables.items():
+        _write_csv(out / f"{name}.csv", rows)
+    (out / "summary.md").write_text(_summary(tables, extra["truth_samples"], quick))
+    return tables
+
+
+def _pad(values: np.ndarray, n: int) -> np.ndarray:
+    return np.concatenate([values, np.full(n - values.shape[0], np.nan)])
+
+
+def _summary(tables: dict, truth_samples: int, quick: bool) -> str:
+    prop = [r for r in tables["propagation"] if r["state"] == "mid-swing"]
+    sigma_max = max(r["sigma"] for r in prop)
+    prop_rows = [r for r in prop if r["sigma"] == sigma_max]
+    return "\n\n".join([
+        "# Inference-backend study" + (" (quick mode)" if quick else ""),
+        "Written by `i2c-fg study inference`" + (" --quick" if quick else "") + ". Figures: `moments_2d.png`, "
+        "`propagation.png`, `convergence.png`, `alpha.png`; full tables in the CSV files beside this one.",
+        f"## 1. Moments of the paper's 2-D example (truth: {truth_samples:.0e}-sample Monte Carlo)",
+        _markdown(tables["moments_2d"], ["method", "evaluations", "mean_error", "cov_error", "kl", "time_us"]),
+        f"## 2. Propagation through the double cart-pole dynamics (mid-swing, sigma = {sigma_max:.3g})",
+        _markdown(prop_rows, ["steps", "method", "evaluations", "mean_error", "relative_cov_error", "time_ms"]),
+        "## 3. i2c on the double cart-pole",
+        _markdown(tables["control"], ["method", "iterations", "time_per_iteration_s", "time_vs_linearize",
+                                      "paper_time_vs_linearize", "planned_cost", "plant_cost_median",
+                                      "plant_success"]),
+        "## 4. Fixed alpha against EM alpha (cubature)",
+        _markdown(tables["alpha"], ["strategy", "final_alpha", "planned_cost", "failed"]),
+    ]) + "\n"
