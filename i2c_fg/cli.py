@@ -21,7 +21,6 @@ and moved into DIR only when complete.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import os
 import shutil
@@ -33,7 +32,7 @@ import numpy as np
 
 from . import tasks as task_registry
 from .em import CONTROLLERS, I2C
-from .inference import _REGISTRY as BACKENDS
+from .inference import names as backend_names
 from .lqr import task_lqr
 
 
@@ -47,7 +46,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     solve = sub.add_parser("solve", help="solve a registered task with EM and report the result")
     solve.add_argument("task", help="task name (see 'i2c-fg tasks')")
-    solve.add_argument("--inference", default=None, help=f"inference backend: {', '.join(sorted(BACKENDS))} "
+    solve.add_argument("--inference", default=None, help=f"inference backend: {', '.join(backend_names())} "
                        "(default: the task's recommendation)")
     solve.add_argument("--iterations", type=int, default=None, help="EM iterations (default: the task's)")
     solve.add_argument("--horizon", type=int, default=None, help="time steps (default: the task's)")
@@ -84,15 +83,14 @@ def solve(args) -> dict:
         raise UsageError(f"--iterations must be >= 1, got {args.iterations}")
     if args.horizon is not None and args.horizon < 1:
         raise UsageError(f"--horizon must be >= 1, got {args.horizon}")
-    if args.inference is not None and args.inference not in BACKENDS:
-        raise UsageError(f"--inference must be one of {', '.join(sorted(BACKENDS))}, got {args.inference!r}")
+    if args.inference is not None and args.inference not in backend_names():
+        raise UsageError(f"--inference must be one of {', '.join(backend_names())}, got {args.inference!r}")
     _check_out(args.out)
 
-    maker = task_registry._REGISTRY[args.task]
-    options = {"seed": args.seed} if "seed" in inspect.signature(maker).parameters else {}
+    options = {"seed": args.seed} if "seed" in task_registry.parameters(args.task) else {}
     if args.horizon is not None:
         options["horizon"] = args.horizon
-    task = maker(**options)
+    task = task_registry.make(args.task, **options)
     solver = I2C(task, inference=args.inference, controller=args.controller)
     result = solver.fit(iterations=args.iterations, progress=not args.quiet)
     post = result.posterior

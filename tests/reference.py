@@ -84,6 +84,15 @@ class DensePosterior:
     def terminal(self) -> tuple[np.ndarray, np.ndarray]:
         return self.tau(self.problem.T)
 
+    def expected_costs(self) -> np.ndarray:
+        """E[C_t] for t < T and E[C_T] under the dense marginals: (z - m)^T W (z - m) + tr(W S)."""
+        p = self.problem
+        costs = []
+        for t, (z, W) in enumerate([*zip(p.z, p.W), (p.zT, p.WT)]):
+            m, S = self.tau(t)
+            costs.append((z - m) @ W @ (z - m) + np.trace(W @ S))
+        return np.array(costs)
+
     def gains(self) -> tuple[np.ndarray, np.ndarray]:
         """Conditional p(u_t | x_t) of the dense marginals: K_t = S_ux S_xx^-1, k_t."""
         dx = self.problem.dx

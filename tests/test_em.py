@@ -12,22 +12,11 @@ from conftest import to_graph, to_prior, to_task  # noqa: E402
 from reference import dense_covariance, random_problem  # noqa: E402
 
 
-def _expected_costs(p, ref):
-    costs = []
-    for t in range(p.T):
-        m, S = ref.tau(t)
-        e = p.z[t] - m
-        costs.append(e @ p.W[t] @ e + np.trace(p.W[t] @ S))
-    m, S = ref.terminal
-    e = p.zT - m
-    return costs + [e @ p.WT @ e + np.trace(p.WT @ S)]
-
-
 def test_closed_form_alpha_on_a_two_step_problem():
     """alpha = (T dz + dzT) / (sum_t E[C_t] + E[C_T]), expectations from the dense posterior."""
     p = random_problem(np.random.default_rng(2), 1, 1, T=2, noise=0.3, alpha=0.4)
     post, _ = estep(to_graph(p))
-    costs = _expected_costs(p, dense_covariance(p))
+    costs = dense_covariance(p).expected_costs()
     assert i2c.closed_form_alpha(post) == pytest.approx((2 * 2 + 1) / sum(costs), rel=1e-12)
 
 

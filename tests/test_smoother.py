@@ -50,16 +50,7 @@ def test_precision_and_covariance_references_agree():
 def test_expected_cost_matches_dense():
     p = random_problem(np.random.default_rng(3), 4, 2, T=10, noise=0.05)
     post, _ = estep(to_graph(p))
-    ref = dense_covariance(p)
-    expected = []
-    for t in range(p.T):
-        m, S = ref.tau(t)
-        e = p.z[t] - m
-        expected.append(e @ p.W[t] @ e + np.trace(p.W[t] @ S))
-    m, S = ref.terminal
-    e = p.zT - m
-    expected.append(e @ p.WT @ e + np.trace(p.WT @ S))
-    np.testing.assert_allclose(post.expected_cost, expected, rtol=1e-10)
+    np.testing.assert_allclose(post.expected_cost, dense_covariance(p).expected_costs(), rtol=1e-10)
 
 
 @pytest.mark.parametrize("noise", [None, 0.05], ids=["deterministic", "noisy"])

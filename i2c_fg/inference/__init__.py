@@ -39,6 +39,11 @@ def register(name: str, factory: Callable[[], MomentMatcher]) -> None:
     _REGISTRY[name] = factory
 
 
+def names() -> list[str]:
+    """The registered backend names."""
+    return sorted(_REGISTRY)
+
+
 def resolve(inference: str | MomentMatcher) -> MomentMatcher:
     """A backend from a registered name or any object with a ``moments`` method."""
     if isinstance(inference, str):
@@ -100,5 +105,5 @@ register("unscented", Unscented)
 register("gauss_hermite", GaussHermite)
 register("monte_carlo", MonteCarlo)
 
-__all__ = ["Cubature", "GaussHermite", "Linearize", "MomentMatcher", "MonteCarlo", "Unscented", "register",
-           "resolve", "statistical_linearization"]
+__all__ = ["Cubature", "GaussHermite", "Linearize", "MomentMatcher", "MonteCarlo", "Unscented", "names",
+           "register", "resolve", "statistical_linearization"]

@@ -7,6 +7,7 @@ argument it is not given).
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 
 from ..problem import Task
@@ -23,6 +24,13 @@ _REGISTRY: dict[str, Callable[..., Task]] = {
 def names() -> list[str]:
     """The registered task names."""
     return sorted(_REGISTRY)
+
+
+def parameters(name: str) -> list[str]:
+    """The keyword arguments task ``name`` accepts in :func:`make`."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown task {name!r}; available: {', '.join(names())}")
+    return list(inspect.signature(_REGISTRY[name]).parameters)
 
 
 def make(name: str, **overrides) -> Task:
