@@ -115,3 +115,65 @@ class PyBulletPlant:
             self.close()
         except Exception:
             pass
+
+
+class PyBulletDynamics:
+    """Model dynamics from PyBullet's rigid-body algorithms, for any URDF of a cart-pole chain.
+
+        qddot = M(q)^-1 (tau - b(q, qdot)),   M from calculateMassMatrix,
+        b = calculateInverseDynamics(q, qdot, 0) (Coriolis, centrifugal and gravity terms)
+
+    integrated like the closed form (semi-implicit Euler at dt / substeps). It is a
+    drop-in for the closed form (``FunctionDynamics(PyBulletDynamics(params), dx, 1)``),
+    for systems whose equations one would rather not derive; it evaluates point by point
+    (tens of thousands of evaluations per second against millions for batched numpy),
+    so it suits tests, linearisation and cubature, not large Gauss-Hermite grids.
+
+    params: a parameter object with urdf(), to_joint, from_joint, force, dt, substeps
+    (e.g. PoleChainParams); urdf: optional URDF text to use instead of params.urdf().
+    """
+
+    def __init__(self, params, urdf: str | None = None) -> None:
+        self.params = params
+        self.client = pybullet.connect(pybullet.DIRECT)
+        with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
+            f.write(params.urdf() if urdf is None else urdf)
+            path = f.name
+        try:
+            self.body = pybullet.loadURDF(path, useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+                                          physicsClientId=self.client)
+        finally:
+            os.unlink(path)
+        pybullet.setGravity(0, 0, -params.gravity, physicsClientId=self.client)
+        self.joints = pybullet.getNumJoints(self.body, physicsClientId=self.client)
+        self.zeros = [0.0] * self.joints
+
+    def accelerations(self, x: np.ndarray, force: float) -> np.ndarray:
+        """Absolute-coordinate accelerations at one state x [dx] under a cart force."""
+        q, qd = self.params.to_joint(x)
+        q, qd = [float(v) for v in q], [float(v) for v in qd]  # lists: numpy arrays crash these calls
+        M = np.array(pybullet.calculateMassMatrix(self.body, q, physicsClientId=self.client))
+        bias = np.array(pybullet.calculateInverseDynamics(self.body, q, qd, self.zeros, physicsClientId=self.client))
+        tau = -bias
+        tau[0] += force
+        qdd = np.linalg.solve(M, tau)
+        return self.params.from_joint(np.zeros_like(qdd), qdd)[qdd.shape[0]:]  # relative -> absolute rates
+
+    def __call__(self, x: np.ndarray, u: np.ndarray, t: int = 0) -> np.ndarray:
+        """Batched one control step, x [N, dx], u [N, 1] -> [N, dx] (a loop over points)."""
+        k = x.shape[1] // 2
+        forces = self.params.force(u)
+        h = self.params.dt / self.params.substeps
+        out = np.empty_like(x)
+        for n in range(x.shape[0]):
+            q, qd = x[n, :k].copy(), x[n, k:].copy()
+            for _ in range(self.params.substeps):
+                qd = qd + h * self.accelerations(np.concatenate([q, qd]), forces[n])
+                q = q + h * qd
+            out[n] = np.concatenate([q, qd])
+        return out
+
+    def close(self) -> None:
+        if self.client is not None and pybullet.isConnected(self.client):
+            pybullet.disconnect(self.client)
+        self.client = None

@@ -111,3 +111,28 @@ def test_plant_renders_headless():
     image = plant.render(160, 120)
     plant.close()
     assert image.shape == (120, 160, 3) and image.dtype == np.uint8 and image.std() > 1.0
+
+
+@pytest.mark.parametrize("name", list(SYSTEMS))
+def test_pybullet_model_backend_equals_the_closed_form(name):
+    from i2c_fg.plant import PyBulletDynamics
+
+    params = SYSTEMS[name]
+    model = PyBulletDynamics(params)
+    rng = np.random.default_rng(3)
+    x = _random_states(params, rng, 200)
+    u = rng.uniform(-12, 12, (200, 1))
+    np.testing.assert_allclose(model(x, u), params.step(x, u), rtol=0, atol=DYNAMICS_TOL)
+    # and it serves as the model of an E-step, giving the closed form's posterior
+    task = i2c.tasks.make(name, horizon=15)
+    alt = i2c.Task(i2c.FunctionDynamics(model, task.dim_x, 1, noise_cov=task.dynamics.noise_cov), task.cost,
+                   task.x0, 15)
+    prior = task.settings["control_prior"]
+    from i2c_fg.graph import ControlGraph
+    from i2c_fg.smoother import estep
+
+    a = estep(ControlGraph.from_task(task, prior, 1.0), i2c.Cubature())[0]
+    b = estep(ControlGraph.from_task(alt, prior, 1.0), i2c.Cubature())[0]
+    model.close()
+    np.testing.assert_allclose(a.mean, b.mean, atol=1e-9)
+    np.testing.assert_allclose(a.cov, b.cov, atol=1e-9)
