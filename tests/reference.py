@@ -111,11 +111,11 @@ def dense_precision(p: LinearProblem) -> DensePosterior:
     Lam, eta = np.zeros((n, n)), np.zeros(n)
 
     def add(rows: list[tuple[slice, np.ndarray]], e: np.ndarray, precision: np.ndarray) -> None:
-        J = np.zeros((e.shape[0], n))
-        for s, block in rows:
-            J[:, s] += block
-        Lam[:] += J.T @ precision @ J
-        eta[:] += J.T @ precision @ e
+        """The factor ||sum_i J_i v_i - e||^2_precision, added block by block (J is block-sparse)."""
+        for si, Ji in rows:
+            eta[si] += Ji.T @ precision @ e
+            for sj, Jj in rows:
+                Lam[si, sj] += Ji.T @ precision @ Jj
 
     xs = lambda t: slice(p.index(t).start, p.index(t).start + dx)  # noqa: E731
     us = lambda t: slice(p.index(t).start + dx, p.index(t).start + dx + du)  # noqa: E731
