@@ -92,7 +92,9 @@ def psd_solve_batched(S: np.ndarray, B: np.ndarray) -> np.ndarray:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         bad = next(t for t in range(S.shape[0]) if lapack.dpotrf(S[t], lower=1)[1] != 0)
-        raise NotPositiveDefinite(f"matrix {bad} of the batch is not positive definite") from None
+        error = NotPositiveDefinite(f"matrix {bad} of the batch is not positive definite")
+        error.index = bad
+        raise error from None
     Y = np.linalg.solve(L, B)
     return np.linalg.solve(np.swapaxes(L, -1, -2), Y)
 

@@ -165,16 +165,18 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
 
     # affine factors: everything that does not depend on the belief is formed once, vectorised
     cost_affine, dyn_affine = cost.affine is not None, dyn.affine is not None
+    # nonlinear factors: the filter uses the backend's moments directly; their linear form
+    # (H, b, Omega) for the record and the GTSAM graph is formed for all steps after the sweep
     if cost_affine:
         Hc, bc, Oc = cost.affine
         R_all, target_all = Oc + noise_z, y_star - bc
     else:
-        Hc, bc, Oc = np.empty((T, r, d)), np.empty((T, r)), np.empty((T, r, r))
+        cost_mu, cost_S, cost_C = np.empty((T, r)), np.empty((T, r, r)), np.empty((T, d, r))
     if dyn_affine:
         F_all, c_all, Od = dyn.affine
         Q_all = Od + dyn.noise
     else:
-        F_all, c_all, Od = np.empty((T, dx, d)), np.empty((T, dx)), np.empty((T, dx, dx))
+        dyn_mu, dyn_S, dyn_C = np.empty((T, dx)), np.empty((T, dx, dx)), np.empty((T, d, dx))
 
     prior_mean, prior_cov = np.empty((T, d)), np.empty((T, d, d))
     filt_mean, filt_cov = np.empty((T, d)), np.empty((T, d, d))
@@ -203,17 +205,19 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
         # 2. cost innovation
         if condition:
             if cost_affine:
-                R, target = R_all[t], target_all[t]
+                H = Hc[t]
+                HC = H @ C
+                S = HC @ H.T + R_all[t]
+                v = target_all[t] - H @ mu
             else:
-                Hc[t], bc[t], Oc[t] = cost.linearize(t, mu, C, backend)
-                R, target = Oc[t] + noise_z, y_star[t] - bc[t]
-            H = Hc[t]
-            HC = H @ C
-            S = HC @ H.T + R
+                mu_y, S_y, C_y = cost.moments(t, mu, C, backend)
+                cost_mu[t], cost_S[t], cost_C[t] = mu_y, S_y, C_y
+                HC = C_y.T
+                S = S_y + noise_z
+                v = y_star[t] - mu_y
             L, info = potrf(S, lower=1, clean=0)
             if info != 0:
                 raise _not_pd("cost innovation covariance", S, t)
-            v = target - H @ mu
             SiHC = potrs(L, HC, lower=1)[0]
             mu_C = mu + SiHC.T @ v
             C_C = C - HC.T @ SiHC
@@ -227,15 +231,16 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
         filt_cov[t] = C_C
         # 3. dynamics prediction
         if dyn_affine:
-            Q = Q_all[t]
+            F = F_all[t]
+            FC = F @ C_C
+            m = F @ mu_C + c_all[t]
+            P = FC @ F.T + Q_all[t]
         else:
-            F_all[t], c_all[t], Od[t] = dyn.linearize(t, mu_C, C_C, backend)
-            Q = Od[t] + dyn.noise[t]
-        F = F_all[t]
-        FC = F @ C_C
+            m, S_x, C_x = dyn.moments(t, mu_C, C_C, backend)
+            dyn_mu[t], dyn_S[t], dyn_C[t] = m, S_x, C_x
+            FC = C_x.T
+            P = S_x + dyn.noise[t]
         cross[t] = FC
-        m = F @ mu_C + c_all[t]
-        P = FC @ F.T + Q
         P += P.T
         P *= 0.5
         L, info = potrf(P, lower=1, clean=1)
@@ -260,10 +265,24 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
                                                          graph.alpha, T)
             log_lik += terminal_log_lik
         log_lik += _likelihood_correction(graph)
+    if not cost_affine:
+        Hc, bc, Oc = _linear_from_moments(cost_mu, cost_S, cost_C, prior_mean, prior_cov, "cost", condition)
+    if not dyn_affine:
+        F_all, c_all, Od = _linear_from_moments(dyn_mu, dyn_S, dyn_C, filt_mean, filt_cov, "dynamics", True)
     lin = Linearization(LinearGaussian(K, k, Sigma_pi), LinearGaussian(Hc, bc, Oc), LinearGaussian(F_all, c_all, Od),
                         terminal_lin)
     return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, pred_chol, cross,
                    m, P, float(log_lik), lin)
+
+
+def _linear_from_moments(mu, S, C, mean, cov, factor: str, formed: bool) -> LinearGaussian:
+    """The statistical linearisations of all steps of a nonlinear factor family, in one batch."""
+    from .inference import linear_from_moments
+
+    if not formed:  # the cost was not conditioned on (prior simulation): no linearisation exists
+        T, r, d = mu.shape[0], mu.shape[1], mean.shape[1]
+        return LinearGaussian(np.full((T, r, d), np.nan), np.full((T, r), np.nan), np.full((T, r, r), np.nan))
+    return linear_from_moments(mu, S, C, mean, cov, factor)
 
 
 def _check_finite(*named: tuple[str, np.ndarray]) -> None:

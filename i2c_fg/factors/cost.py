@@ -47,6 +47,12 @@ class CostFactor:
         E, dx, h = self.measurement.E[t], self.dim_x, self.h
         return lambda tau: h(tau[:, :dx], tau[:, dx:]) @ E.T
 
+    def moments(self, t: int, mean: np.ndarray, cov: np.ndarray, backend):
+        """(mu, S, C) of the whitened measurement of step t under N(mean, cov) of tau_t (nonlinear h)."""
+        from ..inference import checked_moments
+
+        return checked_moments(backend, self.function(t), mean, cov, "cost", t, self.measurement.E.shape[1])
+
     def linearize(self, t: int, mean: np.ndarray, cov: np.ndarray, backend) -> LinearGaussian:
         """(H, b, Omega) of step t at the belief N(mean, cov) of tau_t."""
         if self.affine is not None:

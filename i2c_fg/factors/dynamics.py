@@ -49,6 +49,12 @@ class DynamicsFactor:
         g.jacobian = None if jacobian is None else (lambda tau: jacobian(tau[:, :dx], tau[:, dx:])[0])
         return g
 
+    def moments(self, t: int, mean: np.ndarray, cov: np.ndarray, backend):
+        """(mu, S, C) of f_t(x, u) under the belief N(mean, cov) of tau_t (nonlinear dynamics)."""
+        from ..inference import checked_moments
+
+        return checked_moments(backend, self.function(t), mean, cov, "dynamics", t, self.noise.shape[-1])
+
     def linearize(self, t: int, mean: np.ndarray, cov: np.ndarray, backend) -> LinearGaussian:
         """(F, c, Omega) of step t at the filtered belief N(mean, cov) of tau_t."""
         if self.affine is not None:

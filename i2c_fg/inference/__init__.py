@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from ..factors.linear import LinearGaussian
-from ..gaussian import NotPositiveDefinite, NumericalError, psd_solve, symmetrize
+from ..gaussian import NotPositiveDefinite, NumericalError, psd_solve, psd_solve_batched, symmetrize
 
 
 class MomentMatcher(Protocol):
@@ -56,9 +56,9 @@ def resolve(inference: str | MomentMatcher) -> MomentMatcher:
     return inference
 
 
-def statistical_linearization(backend: MomentMatcher, g: Callable[[np.ndarray], np.ndarray], m: np.ndarray,
-                              P: np.ndarray, factor: str, t: int, dim_y: int | None = None) -> LinearGaussian:
-    """(H, b, Omega) of y = g(x) at N(m, P) from the backend's moments (see module docstring).
+def checked_moments(backend: MomentMatcher, g: Callable[[np.ndarray], np.ndarray], m: np.ndarray, P: np.ndarray,
+                    factor: str, t: int, dim_y: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The backend's (mu_y, S_y, C_xy) of y = g(x) at N(m, P), with g's output shape and finiteness checked.
 
     factor and t name the factor for error messages; dim_y, when given, is the
     output dimension g must return ([N, dim_y] for N points).
@@ -73,13 +73,36 @@ def statistical_linearization(backend: MomentMatcher, g: Callable[[np.ndarray], 
         raise NumericalError(f"{factor} factor: {error.detail}", time_step=t) from error
     if not math.isfinite(float(mu_y.sum() + S_y.sum() + C_xy.sum())):
         raise NumericalError(f"{factor} factor: non-finite moments", time_step=t)
+    return mu_y, S_y, C_xy
+
+
+def linear_from_moments(mu_y: np.ndarray, S_y: np.ndarray, C_xy: np.ndarray, m: np.ndarray, P: np.ndarray,
+                        factor: str = "factor") -> LinearGaussian:
+    """H = C_xy^T P^-1, b = mu_y - H m, Omega = S_y - H P H^T, for one step or a stack over time.
+
+    mu_y [..., dy], S_y [..., dy, dy], C_xy [..., dx, dy], m [..., dx], P [..., dx, dx].
+    """
     try:
-        HT = psd_solve(P, C_xy)
-    except NotPositiveDefinite:
-        raise NumericalError(f"{factor} factor: the belief covariance is not positive definite", time_step=t) from None
-    H = np.ascontiguousarray(HT.T)
-    Omega = symmetrize(S_y - H @ P @ HT)
-    return LinearGaussian(H, mu_y - H @ m, Omega)
+        if P.ndim == 2:
+            HT = psd_solve(P, C_xy)
+        else:
+            HT = psd_solve_batched(P, C_xy)
+    except NotPositiveDefinite as error:
+        raise NumericalError(f"{factor} factor: the belief covariance is not positive definite",
+                             time_step=getattr(error, "index", None)) from None
+    H = np.ascontiguousarray(np.swapaxes(HT, -1, -2))
+    Omega = symmetrize(S_y - H @ C_xy)  # H P H^T = C_xy^T P^-1 C_xy = H C_xy
+    return LinearGaussian(H, mu_y - np.einsum("...ij,...j->...i", H, m), Omega)
+
+
+def statistical_linearization(backend: MomentMatcher, g: Callable[[np.ndarray], np.ndarray], m: np.ndarray,
+                              P: np.ndarray, factor: str, t: int, dim_y: int | None = None) -> LinearGaussian:
+    """(H, b, Omega) of y = g(x) at N(m, P) from the backend's moments (see module docstring)."""
+    mu_y, S_y, C_xy = checked_moments(backend, g, m, P, factor, t, dim_y)
+    try:
+        return linear_from_moments(mu_y, S_y, C_xy, m, P, factor)
+    except NumericalError as error:
+        raise NumericalError(error.detail, time_step=t) from None
 
 
 def _shape_checked(g: Callable[[np.ndarray], np.ndarray], dim_y: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -105,5 +128,5 @@ register("unscented", Unscented)
 register("gauss_hermite", GaussHermite)
 register("monte_carlo", MonteCarlo)
 
-__all__ = ["Cubature", "GaussHermite", "Linearize", "MomentMatcher", "MonteCarlo", "Unscented", "names",
-           "register", "resolve", "statistical_linearization"]
+__all__ = ["Cubature", "GaussHermite", "Linearize", "MomentMatcher", "MonteCarlo", "Unscented", "checked_moments",
+           "linear_from_moments", "names", "register", "resolve", "statistical_linearization"]
