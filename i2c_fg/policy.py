@@ -120,7 +120,8 @@ class ExpertPolicy:
             raise ValueError("state_cov must be symmetric positive definite") from None
         object.__setattr__(self, "state_mean", np.ascontiguousarray(mean))
         object.__setattr__(self, "state_cov", np.ascontiguousarray(cov))
-        object.__setattr__(self, "_chol", chol)
+        # whitening L_t^-1, formed once for all t (weight() is called at every step of every E-step)
+        object.__setattr__(self, "_whiten", np.linalg.solve(chol, np.broadcast_to(np.eye(dx), chol.shape)))
 
     @property
     def horizon(self) -> int:
@@ -137,9 +138,8 @@ class ExpertPolicy:
     def weight(self, t: int, x: np.ndarray) -> np.ndarray:
         """p_CL for x [dx] (a float) or a batch [N, dx] (-> [N])."""
         x = np.asarray(x, dtype=np.float64)
-        delta = np.atleast_2d(x) - self.state_mean[t]
-        w = np.linalg.solve(self._chol[t], delta.T)
-        p = np.exp(-0.5 * np.einsum("in,in->n", w, w))
+        w = (np.atleast_2d(x) - self.state_mean[t]) @ self._whiten[t].T
+        p = np.exp(-0.5 * np.einsum("ni,ni->n", w, w))
         return p if x.ndim == 2 else float(p[0])
 
     def gaussian_prior(self) -> None:
