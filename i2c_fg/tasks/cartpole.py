@@ -17,6 +17,12 @@ Start x_0 ~ N([0, pi, 0, 0], 1e-5 I); process noise 1e-8 I.
 Cost z = [x, sin theta, cos theta, xdot, thetadot, u] -> [0, 0, 1, 0, 0, 0],
 Theta = diag(1, 1, 100, 10, 1, 1); terminal on the first five with the same weights.
 
+Recommended settings (measured in ``benchmarks/swing_up.py``): cubature, closed-form
+alpha from 1/80, the expert controller with Sigma_u = 3 for 100 iterations, then 10
+refining feedback iterations. The original configuration's Sigma_u = 1 plans 84,357
+against 79,362 with Sigma_u = 3 (the prior's variance is posterior policy iteration's
+step size).
+
 Example::
 
     import i2c_fg as i2c
@@ -53,5 +59,5 @@ def make(horizon: int = 500, params: PoleChainParams = PARAMS, seed: int = 0, in
         terminal_features=terminal_features, terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 0.0]),
         terminal_weight=np.diag(weights),
         settings={"inference": "cubature", "alpha": 1.0 / 80.0, "alpha_update": "closed_form",
-                  "controller": "expert", "sigma_u": 1.0, "iterations": 100, "refine": 10},
+                  "controller": "expert", "sigma_u": 3.0, "iterations": 100, "refine": 10},
         seed=seed)

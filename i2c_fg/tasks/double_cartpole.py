@@ -18,6 +18,12 @@ Cost z = [x, sin th1, cos th1, sin th2, cos th2, xdot, th1dot, th2dot, u] ->
 [0, 0, 1, 0, 1, 0, 0, 0, 0], Theta = 1e-3 diag(1, 1, 100, 1, 100, 10, 1, 1) and 1e-4 on u;
 the terminal cost uses the state part.
 
+Recommended settings (measured in ``benchmarks/swing_up.py``): cubature, alpha from 20
+with the closed-form update limited to 1 % per iteration, the expert controller with
+Sigma_u = 3 for 200 iterations, then 10 refining feedback iterations (without them the
+executed feedback policy falls over; with the original Sigma_u = 1 the plan costs 40.6
+against 35.0).
+
 PyBullet's URDF has a relative second joint (q_2 = theta_2 - theta_1); the plant
 converts both ways.
 """
@@ -51,5 +57,5 @@ def make(horizon: int = 250, params: PoleChainParams = PARAMS, seed: int = 0, in
         weight=np.diag(np.r_[weights, 1e-4]), terminal_features=terminal_features,
         terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0]), terminal_weight=np.diag(weights),
         settings={"inference": "cubature", "alpha": 20.0, "alpha_update": "ratio_limited",
-                  "controller": "expert", "sigma_u": 1.0, "iterations": 200, "refine": 10},
+                  "controller": "expert", "sigma_u": 3.0, "iterations": 200, "refine": 10},
         seed=seed)
