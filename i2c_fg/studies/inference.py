@@ -174,7 +174,17 @@ def propagation(quick: bool) -> list[dict]:
 
 # ---- part 3 and 4: control -----------------------------------------------------------------------------------
 
+def paper_prior(task):
+    """The paper's shared control prior for the double cart-pole: N(0.01 randn, 1) (REFERENCE.md section 7)."""
+    from ..policy import LinearGaussianPolicy
+
+    mu_u = task.settings["control_prior"].k
+    return LinearGaussianPolicy.open_loop(mu_u, np.eye(1), task.horizon, task.dim_x)
+
+
 def control(quick: bool) -> tuple[list[dict], dict]:
+    """Every backend with the paper's shared settings: Sigma_u = 1, alpha from 20 ratio-limited to 1 %,
+    expert controller, 200 iterations (12 quick), then the task's 10 refining feedback iterations."""
     task = make("double_cartpole")
     iterations = 12 if quick else task.settings["iterations"]
     backends = {"linearize": inference.Linearize(), "cubature": inference.Cubature(),
@@ -185,7 +195,7 @@ def control(quick: bool) -> tuple[list[dict], dict]:
     for name, backend in backends.items():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            result = I2C(task, inference=backend).fit(iterations=iterations)
+            result = I2C(task, inference=backend, control_prior=paper_prior(task)).fit(iterations=iterations)
             ev = evaluate(task, result.policy, rollouts=3 if quick else 20, seed=0, plant="pybullet")
         histories[name] = result.history
         rows.append({"method": name, "iterations": result.history.iterations,
@@ -210,7 +220,8 @@ def alpha_strategies(quick: bool) -> tuple[list[dict], dict]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             try:
-                result = I2C(task, inference="cubature", alpha=alpha, alpha_update=update).fit(iterations=iterations)
+                result = I2C(task, inference="cubature", alpha=alpha, alpha_update=update,
+                             control_prior=paper_prior(task)).fit(iterations=iterations)
             except Exception as error:  # a fixed alpha can diverge: that is a result of the study
                 rows.append({"strategy": name, "final_alpha": alpha, "planned_cost": float("nan"),
                              "failed": str(error)})
