@@ -20,6 +20,20 @@ import numpy as np
 import pybullet
 
 
+def _load(urdf: str) -> tuple[int, int]:
+    """A new DIRECT client with the URDF loaded on a fixed base, inertias from the file."""
+    client = pybullet.connect(pybullet.DIRECT)
+    with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
+        f.write(urdf)
+        path = f.name
+    try:
+        body = pybullet.loadURDF(path, useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+                                 physicsClientId=client)
+    finally:
+        os.unlink(path)
+    return client, body
+
+
 class Plant(Protocol):
     def reset(self, x0: np.ndarray) -> np.ndarray: ...
 
@@ -40,15 +54,7 @@ class PyBulletPlant:
 
     def __init__(self, params, motors_off: bool = True, damping_off: bool = True) -> None:
         self.params = params
-        self.client = pybullet.connect(pybullet.DIRECT)
-        with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
-            f.write(params.urdf())
-            path = f.name
-        try:
-            self.body = pybullet.loadURDF(path, useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
-                                          physicsClientId=self.client)
-        finally:
-            os.unlink(path)
+        self.client, self.body = _load(params.urdf())
         c = self.client
         pybullet.setGravity(0, 0, -params.gravity, physicsClientId=c)
         pybullet.setPhysicsEngineParameter(fixedTimeStep=params.dt, numSubSteps=params.substeps, physicsClientId=c)
@@ -135,15 +141,7 @@ class PyBulletDynamics:
 
     def __init__(self, params, urdf: str | None = None) -> None:
         self.params = params
-        self.client = pybullet.connect(pybullet.DIRECT)
-        with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
-            f.write(params.urdf() if urdf is None else urdf)
-            path = f.name
-        try:
-            self.body = pybullet.loadURDF(path, useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
-                                          physicsClientId=self.client)
-        finally:
-            os.unlink(path)
+        self.client, self.body = _load(params.urdf() if urdf is None else urdf)
         pybullet.setGravity(0, 0, -params.gravity, physicsClientId=self.client)
         self.joints = pybullet.getNumJoints(self.body, physicsClientId=self.client)
         self.zeros = [0.0] * self.joints
