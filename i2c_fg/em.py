@@ -191,8 +191,10 @@ class I2C:
                  alpha_update: str | AlphaUpdate | None = None,
                  control_prior: Gaussian | LinearGaussianPolicy | None = None, controller: str | None = None,
                  smoother: str = "rts", stochastic: bool | None = None) -> None:
-        settings = task.settings
-        pick = lambda value, name: settings.get(name, DEFAULTS[name]) if value is None else value  # noqa: E731
+        def pick(value, name: str):
+            """The caller's value, else the task's recommendation, else the library default."""
+            return task.settings.get(name, DEFAULTS[name]) if value is None else value
+
         inference, alpha = pick(inference, "inference"), pick(alpha, "alpha")
         alpha_update, control_prior = pick(alpha_update, "alpha_update"), pick(control_prior, "control_prior")
         controller, stochastic = pick(controller, "controller"), pick(stochastic, "stochastic")
