@@ -44,7 +44,14 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="i2c-fg", description="Stochastic optimal control as approximate "
                                      "Bayesian input inference (i2c) on a GTSAM factor graph.")
     sub = parser.add_subparsers(dest="command", required=True)
-    solve = sub.add_parser("solve", help="solve a registered task with EM and report the result")
+    solve = sub.add_parser(
+        "solve", help="solve a registered task with EM and report the result",
+        description="Run EM on a registered task (per-iteration progress: iteration, expected cost, alpha, "
+                    "time), roll the feedback policy out from the mean initial state on the task's PyBullet "
+                    "plant (or its model), and print the final state, planned and simulated cost and success. "
+                    "With --out DIR also write trajectory.png (2-sigma bands and the rollout), history.png "
+                    "(cost and alpha per iteration), gains.png, rollout.gif (PyBullet tasks), result.npz and "
+                    "summary.json; files appear only when all are written.")
     solve.add_argument("task", help="task name (see 'i2c-fg tasks')")
     solve.add_argument("--inference", default=None, help=f"inference backend: {', '.join(backend_names())} "
                        "(default: the task's recommendation)")

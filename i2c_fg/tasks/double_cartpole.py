@@ -26,6 +26,13 @@ against 35.0).
 
 PyBullet's URDF has a relative second joint (q_2 = theta_2 - theta_1); the plant
 converts both ways.
+
+Example::
+
+    import i2c_fg as i2c
+    task = i2c.tasks.make("double_cartpole")
+    result = i2c.I2C(task, inference="cubature").fit()
+    rollouts = i2c.evaluate(task, result.policy, rollouts=10, seed=0, plant="pybullet")
 """
 
 from __future__ import annotations
