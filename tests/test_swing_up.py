@@ -10,7 +10,8 @@ import pytest
 import i2c_fg as i2c
 
 
-def _solve(name, iterations):
+def _solve(name, iterations=None):
+    """Solve with the task's recommended settings (iterations=None: exactly those, nothing else given)."""
     task = i2c.tasks.make(name)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # off-plan sigma points may overflow cos/sin terms
@@ -35,7 +36,7 @@ def test_cartpole_swing_up_plan_and_plant_rollout():
 
 @pytest.mark.slow
 def test_double_cartpole_swing_up_plan_and_plant_rollout():
-    task, result = _solve("double_cartpole", iterations=100)
+    task, result = _solve("double_cartpole")  # the recommended 200 + 10 iterations, about 12 s
     assert np.all(_poles_upright(task, result.posterior.terminal.mean) > 0.99)
     rollout = i2c.evaluate(task, result.policy, rollouts=5, seed=0, plant="pybullet")
     for states in rollout.states:
