@@ -132,8 +132,9 @@ def dense_precision(p: LinearProblem) -> DensePosterior:
 def dense_covariance(p: LinearProblem) -> DensePosterior:
     """Posterior by conditioning the prior of v on all pseudo-measurements at once.
 
-    v = M w + n with independent noises w = [x_0 - m0, eps_0, eta_0, eps_1, eta_1, ...];
-    the weights must be positive definite (the measurement noise (alpha W)^-1 exists).
+    v = M w + n with independent noises w = [x_0 - m0, eps_0, eta_0, eps_1, eta_1, ...].
+    Positive definite weights measure every component; diagonal semi-definite ones only
+    the weighted components (the likelihood is then that of those components).
     """
     T, dx, du = p.T, p.dx, p.du
     nw = dx + T * (du + dx)
@@ -160,12 +161,26 @@ def dense_covariance(p: LinearProblem) -> DensePosterior:
     sT = p.index(T)
     M[sT], offset[sT] = x_map, x_off
     prior_cov = M @ Sw @ M.T
-    z = np.concatenate([p.z.ravel(), p.zT])
-    R = scipy.linalg.block_diag(*[np.linalg.inv(p.alpha * W) for W in p.W], np.linalg.inv(p.alpha * p.WT))
-    # every variable is measured exactly once, in order: H is the identity on v
-    S = prior_cov + R
-    G = np.linalg.solve(S, prior_cov).T
-    innovation = z - offset
+    weights = [*p.W, p.WT]
+    # each cost block measures its variables: all of them for a positive definite weight, only the
+    # weighted components for a diagonal semi-definite one (the likelihood is then theirs)
+    rows, noises, values, start = [], [], [], 0
+    for W, zb in zip(weights, [*p.z, p.zT]):
+        n = W.shape[0]
+        if np.all(np.linalg.eigvalsh(W) > 0):
+            keep, noise = np.ones(n, bool), np.linalg.inv(p.alpha * W)
+        else:
+            assert np.allclose(W, np.diag(np.diag(W))), "singular weights must be diagonal here"
+            keep = np.diag(W) > 0
+            noise = np.diag(1.0 / (p.alpha * np.diag(W)[keep]))
+        rows.append(np.eye(p.size)[start: start + n][keep])
+        noises.append(noise)
+        values.append(zb[keep])
+        start += n
+    H, R, z = np.vstack(rows), scipy.linalg.block_diag(*noises), np.concatenate(values)
+    S = H @ prior_cov @ H.T + R
+    G = np.linalg.solve(S, H @ prior_cov).T
+    innovation = z - H @ offset
     mean = offset + G @ innovation
     cov = prior_cov - G @ S @ G.T
     sign, logdet = np.linalg.slogdet(S)

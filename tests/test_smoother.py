@@ -112,3 +112,20 @@ def test_singular_weights_are_whitened_not_inverted():
     np.testing.assert_allclose(post.mean, ref.mean, atol=EXACT)
     np.testing.assert_allclose(post.cov, ref.cov, atol=EXACT)
     assert post.cost_rank == p.T * 3 + 3
+
+
+def test_time_varying_rank_of_the_weights_gives_the_exact_posterior_and_likelihood():
+    """Steps whose weights have different ranks (zero-padded whitening rows) keep the exact
+    posterior and log p(z*) of the weighted components."""
+    rng = np.random.default_rng(8)
+    p = random_problem(rng, 3, 2, T=7, noise=None, alpha=0.6)
+    diag = rng.uniform(0.5, 2.0, (p.T, 5))
+    for t, zeros in enumerate([[], [0], [1, 3], [], [0, 2, 4], [4], []]):
+        diag[t, zeros] = 0.0
+    p.W = np.stack([np.diag(d) for d in diag])
+    post, _ = estep(to_graph(p))
+    ref = dense_covariance(p)
+    np.testing.assert_allclose(post.mean, ref.mean, atol=EXACT)
+    np.testing.assert_allclose(post.cov, ref.cov, atol=EXACT)
+    assert post.log_likelihood == pytest.approx(ref.log_likelihood, rel=1e-10)
+    assert post.cost_rank == int((diag > 0).sum()) + 3
