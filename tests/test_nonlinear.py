@@ -141,3 +141,24 @@ def test_linearize_uses_the_models_jacobian_when_given():
     assert len(calls) == 20  # one Jacobian per dynamics factor
     np.testing.assert_allclose(exact.mean, fd.mean, atol=1e-7)
     np.testing.assert_allclose(exact.cov, fd.cov, atol=1e-7)
+
+
+def test_gtsam_agrees_with_rts_under_the_expert_prior():
+    """The expert prior's Gaussian form depends on the forward belief; the exported graph carries it."""
+    task = i2c.tasks.make("pendulum", horizon=40)
+    result = i2c.I2C(task, controller="expert").fit(iterations=5)
+    assert isinstance(result.prior, i2c.ExpertPolicy)
+    graph = ControlGraph.from_task(task, result.prior, result.alpha)
+    assert not graph.is_affine
+    rts, _ = estep(graph, i2c.Cubature(), smoother="rts")
+    gt, _ = estep(graph, i2c.Cubature(), smoother="gtsam")
+    np.testing.assert_allclose(gt.mean, rts.mean, atol=1e-8)
+    np.testing.assert_allclose(gt.cov, rts.cov, atol=1e-8)
+
+
+def test_calibrated_alpha_on_a_nonlinear_task():
+    """alpha calibrated once on the simulated prior of the pendulum: finite, positive, then frozen."""
+    task = i2c.tasks.make("pendulum", horizon=40)
+    result = i2c.I2C(task, alpha_update="calibrated").fit(iterations=3)
+    alphas = result.history.alpha
+    assert np.isfinite(alphas[0]) and alphas[0] > 0 and np.all(alphas == alphas[0])
