@@ -128,11 +128,13 @@ ALPHA_UPDATES: dict[str, Callable[[], AlphaUpdate]] = {
 }
 
 
-CONTROLLERS: dict[str, Callable[[Posterior, object], object]] = {
-    "open_loop": lambda posterior, prior: posterior.open_loop_policy(),
-    "feedback": lambda posterior, prior: posterior.policy(),
-    "expert": lambda posterior, prior: posterior.expert_policy(),
-    "prior": lambda posterior, prior: prior,
+#: The next control prior from the posterior, the current prior and the posterior controller
+#: (computed once per iteration and shared with the result).
+CONTROLLERS: dict[str, Callable[[Posterior, object, LinearGaussianPolicy], object]] = {
+    "open_loop": lambda posterior, prior, policy: posterior.open_loop_policy(),
+    "feedback": lambda posterior, prior, policy: policy,
+    "expert": lambda posterior, prior, policy: posterior.expert_policy(policy),
+    "prior": lambda posterior, prior, policy: prior,
 }
 
 
@@ -261,8 +263,8 @@ class I2C:
                     if not np.isfinite(posterior.total_cost):
                         raise NumericalError("non-finite expected cost in the posterior")
                     new_alpha = alpha_update.update(alpha, posterior)
-                    new_prior = CONTROLLERS[controller](posterior, prior)
                     policy = posterior.policy()
+                    new_prior = CONTROLLERS[controller](posterior, prior, policy)
                 except NumericalError as error:
                     raise error.at_iteration(i, result) from error
                 except np.linalg.LinAlgError as error:

@@ -99,11 +99,12 @@ class Posterior(NamedTuple):
         T = self.mean.shape[0]
         return LinearGaussianPolicy.open_loop(self.action_mean, self.action_cov, T, self.dim_x)
 
-    def expert_policy(self) -> ExpertPolicy:
-        """The expert mixture of the posterior controller and the u-marginals, weighted by
-        the plausibility of x under the smoothed state marginals."""
+    def expert_policy(self, closed_loop: LinearGaussianPolicy | None = None) -> ExpertPolicy:
+        """The expert mixture of the posterior controller (``closed_loop``, if already formed) and
+        the u-marginals, weighted by the plausibility of x under the smoothed state marginals."""
         dx = self.dim_x
-        return ExpertPolicy(self.policy(), self.open_loop_policy(), self.mean[:, :dx], self.cov[:, :dx, :dx])
+        closed_loop = self.policy() if closed_loop is None else closed_loop
+        return ExpertPolicy(closed_loop, self.open_loop_policy(), self.mean[:, :dx], self.cov[:, :dx, :dx])
 
 
 class Forward(NamedTuple):
