@@ -300,6 +300,18 @@ class Task:
 
         return PyBulletPlant(self.params)
 
+    def saturate(self, u: Array) -> Array:
+        """The applied action: u [N, du] clipped to ``action_limits`` (unchanged without limits)."""
+        if self.action_limits is None:
+            return u
+        return np.clip(u, self.action_limits[0], self.action_limits[1])
+
+    def transition(self, x: Array, u: Array, t: int = 0) -> Array:
+        """Mean next state f_t(x, sat(u)) for a batch x [N, dx], u [N, du] -> [N, dx]: the action is
+        saturated to ``action_limits`` first, so every user of the task (inference, rollouts,
+        baselines) applies the same action whatever its dynamics function does with limits."""
+        return self.dynamics(x, self.saturate(u), t)
+
     @property
     def dim_x(self) -> int:
         return self.dynamics.dim_x
