@@ -19,7 +19,7 @@ from gtsam.symbol_shorthand import U, X
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from i2c_fg.smoother import estep, forward, rts  # noqa: E402
+from i2c_fg.estep import estep, forward, rts  # noqa: E402
 
 from conftest import to_graph  # noqa: E402
 from reference import dense_precision, random_problem  # noqa: E402

@@ -71,7 +71,7 @@ def main() -> None:
             floor = evaluation_floor(task, points(task.dim_x + task.dim_u))
             ev = i2c.evaluate(task, result.policy, rollouts=args.rollouts, seed=0, plant="pybullet")
             success = np.mean([task.success(s[-1]) for s in ev.states])
-            iters = f"{task.settings['iterations']} (+{task.settings.get('refine', 0)})"
+            iters = f"{task.settings.iterations} (+{task.settings.refine})"
             p10, p50, p90 = (ev.percentile(q) for q in (10, 50, 90))
             print(f"| {name} | {label} | {1e3 * per_iter:.1f} | {1e3 * floor:.1f} | {iters} | "
                   f"{first[0] + 1 if first else '-'} | {result.posterior.total_cost:.6g} | {p10:.6g} | {p50:.6g} | "

@@ -6,6 +6,7 @@
 
 from . import inference, tasks
 from .em import (
+                 ALPHA_MAX,
                  I2C,
                  CalibratedAlpha,
                  ClosedFormAlpha,
@@ -15,18 +16,19 @@ from .em import (
                  RatioLimitedAlpha,
                  closed_form_alpha,
 )
+from .estep import Posterior, estep
 from .evaluate import Evaluation, evaluate
-from .gaussian import Gaussian, NotPositiveDefinite, NumericalError
+from .gaussian import Gaussian, LinearGaussian, NotPositiveDefinite, NumericalError
 from .graph import ControlGraph, Linearization
 from .inference import Cubature, GaussHermite, Linearize, MonteCarlo, Unscented
 from .lqr import LQRSolution, solve_lqr, task_lqr
 from .policy import ExpertPolicy, LinearGaussianPolicy
-from .problem import FunctionDynamics, LinearDynamics, QuadraticCost, Task
-from .smoother import Posterior, estep
+from .problem import FunctionDynamics, LinearDynamics, QuadraticCost, Settings, Task
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "ALPHA_MAX", "LinearGaussian", "Settings",
     "CalibratedAlpha", "closed_form_alpha", "ClosedFormAlpha", "ControlGraph", "Cubature", "estep", "evaluate",
     "Evaluation", "ExpertPolicy", "FixedAlpha", "FunctionDynamics", "GaussHermite", "Gaussian", "History", "I2C",
     "I2CResult", "inference", "LinearDynamics", "LinearGaussianPolicy", "Linearization", "Linearize", "LQRSolution",

@@ -25,18 +25,26 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
+import gtsam
 import numpy as np
 
 from . import _checks
+from .estep import SMOOTHERS, Posterior, estep, prior_marginals
 from .gaussian import Gaussian, NumericalError
-from .graph import ControlGraph
+from .graph import ControlGraph, Linearization
 from .inference import resolve
-from .policy import LinearGaussianPolicy
-from .smoother import SMOOTHERS, Posterior, estep, prior_marginals
+from .policy import ExpertPolicy, LinearGaussianPolicy
+from .problem import Settings, Task
+
+#: alpha never exceeds this: on tasks whose targets can be met exactly the closed form grows without
+#: bound (the expected cost goes to zero), and past ~1e12 the cost likelihood's noise I / alpha is
+#: below round-off of typical innovation covariances. Hitting it warns once per fit.
+ALPHA_MAX = 1e12
 
 
 def closed_form_alpha(posterior: Posterior) -> float:
@@ -46,6 +54,14 @@ def closed_form_alpha(posterior: Posterior) -> float:
     if not np.isfinite(total) or total <= 0.0:
         raise NumericalError(f"the expected cost must be finite and positive to update alpha, got {total:.3g}")
     return posterior.cost_rank / total
+
+
+def _capped(alpha: float) -> float:
+    if alpha > ALPHA_MAX:
+        warnings.warn(f"alpha reached its cap ALPHA_MAX = {ALPHA_MAX:g} (the closed form asked for {alpha:.3g}): "
+                      "the task's targets are met almost exactly", RuntimeWarning, stacklevel=3)
+        return ALPHA_MAX
+    return alpha
 
 
 class AlphaUpdate(Protocol):
@@ -75,7 +91,7 @@ class ClosedFormAlpha:
         return alpha
 
     def update(self, alpha: float, posterior: Posterior) -> float:
-        return closed_form_alpha(posterior)
+        return _capped(closed_form_alpha(posterior))
 
 
 @dataclass(frozen=True)
@@ -99,7 +115,7 @@ class RatioLimitedAlpha:
         return alpha
 
     def update(self, alpha: float, posterior: Posterior) -> float:
-        return alpha * float(np.clip(closed_form_alpha(posterior) / alpha, self.lower, self.upper))
+        return _capped(alpha * float(np.clip(closed_form_alpha(posterior) / alpha, self.lower, self.upper)))
 
 
 @dataclass(frozen=True)
@@ -114,7 +130,7 @@ class CalibratedAlpha:
 
     def start(self, alpha: float, graph: ControlGraph, backend) -> float:
         posterior = self.posterior if self.posterior is not None else prior_marginals(graph, backend)
-        return closed_form_alpha(posterior)
+        return _capped(closed_form_alpha(posterior))
 
     def update(self, alpha: float, posterior: Posterior) -> float:
         return alpha
@@ -128,13 +144,38 @@ ALPHA_UPDATES: dict[str, Callable[[], AlphaUpdate]] = {
 }
 
 
-#: The next control prior from the posterior, the current prior and the posterior controller
-#: (computed once per iteration and shared with the result).
-CONTROLLERS: dict[str, Callable[[Posterior, object, LinearGaussianPolicy], object]] = {
-    "open_loop": lambda posterior, prior, policy: posterior.open_loop_policy(),
-    "feedback": lambda posterior, prior, policy: policy,
-    "expert": lambda posterior, prior, policy: posterior.expert_policy(policy),
-    "prior": lambda posterior, prior, policy: prior,
+# --- the M-step's prior updates (posterior policy iteration) -----------------------------------------
+
+def open_loop_prior(posterior: Posterior, prior) -> LinearGaussianPolicy:
+    """The posterior u-marginals N(mu_u,t, Sigma_uu,t), ignoring the state."""
+    return LinearGaussianPolicy.open_loop(posterior.action_mean, posterior.action_cov, posterior.horizon,
+                                          posterior.dim_x)
+
+
+def feedback_prior(posterior: Posterior, prior) -> LinearGaussianPolicy:
+    """The posterior conditional p(u_t | x_t) = N(K_t x + k_t, Sigma_pi,t)."""
+    return posterior.policy()
+
+
+def expert_prior(posterior: Posterior, prior) -> ExpertPolicy:
+    """The expert mixture of the posterior conditional and the u-marginals, weighted by the plausibility
+    p_CL = exp(-d/2) of x under the smoothed state marginals."""
+    dx = posterior.dim_x
+    return ExpertPolicy(posterior.policy(), open_loop_prior(posterior, prior), posterior.mean[:, :dx],
+                        posterior.cov[:, :dx, :dx])
+
+
+def keep_prior(posterior: Posterior, prior):
+    """The user's prior, unchanged (EM on alpha alone)."""
+    return prior
+
+
+#: The next control prior from the posterior and the current prior, by controller name.
+CONTROLLERS: dict[str, Callable[[Posterior, object], object]] = {
+    "open_loop": open_loop_prior,
+    "feedback": feedback_prior,
+    "expert": expert_prior,
+    "prior": keep_prior,
 }
 
 
@@ -155,51 +196,53 @@ class History(NamedTuple):
 class I2CResult(NamedTuple):
     """policy: the posterior controller of the last E-step; posterior: its marginals;
     history: per-iteration records; alpha: the value after the last M-step;
-    prior: the control prior the next E-step would use."""
+    prior: the control prior the next E-step would use; graph: the graph of the last E-step
+    (with the prior and alpha it used); linearization: that E-step's linear forms."""
 
     policy: LinearGaussianPolicy
     posterior: Posterior
     history: History
     alpha: float
-    prior: LinearGaussianPolicy
+    prior: LinearGaussianPolicy | ExpertPolicy
+    graph: ControlGraph
+    linearization: Linearization
 
-
-#: Library defaults, used when neither the caller nor the task's settings give a value.
-DEFAULTS = {
-    "inference": "cubature",
-    "alpha": 1.0,
-    "alpha_update": "closed_form",
-    "control_prior": None,  # N(0, I)
-    "controller": "open_loop",
-    "stochastic": True,
-}
+    def factor_graph(self) -> gtsam.GaussianFactorGraph:
+        """The ``gtsam.GaussianFactorGraph`` of the last E-step: GTSAM's ``optimize()`` and ``Marginals`` on it
+        reproduce ``posterior`` (its elimination order: ``graph.ordering()``)."""
+        return self.graph.gaussian_factor_graph(self.linearization)
 
 
 class I2C:
     """Approximate Bayesian input inference for control.
 
-    Every argument left as None is taken from ``task.settings`` (the task's
-    recommended settings) and otherwise from :data:`DEFAULTS`.
+    Every argument left as None is taken from ``task.settings`` (the task's recommended
+    :class:`~i2c_fg.Settings`).
 
-    task: the problem; inference: backend name or object for nonlinear factors;
-    alpha: initial inverse temperature; alpha_update: "fixed", "closed_form",
-    "ratio_limited", "calibrated" or a strategy object; control_prior: an
-    open-loop Gaussian N(mu_u, Sigma_u) or a LinearGaussianPolicy; controller:
-    "open_loop", "feedback" or "prior"; smoother: "rts" or "gtsam";
-    stochastic: plan with the model's process noise (True) or certainty-equivalent (False).
+    task: the problem (a :class:`~i2c_fg.Task`); inference: backend name or object for nonlinear factors;
+    alpha: initial inverse temperature; alpha_update: "fixed", "closed_form", "ratio_limited",
+    "calibrated" or a strategy object; control_prior: an open-loop Gaussian N(mu_u, Sigma_u) or a
+    LinearGaussianPolicy; controller: "open_loop", "feedback", "expert" or "prior"; smoother:
+    "information" (default), "rts" or "gtsam"; stochastic: plan with the model's process noise (True) or
+    certainty-equivalent (False).
     """
 
-    def __init__(self, task, inference: str | object | None = None, alpha: float | None = None,
+    def __init__(self, task: Task, inference: str | object | None = None, alpha: float | None = None,
                  alpha_update: str | AlphaUpdate | None = None,
                  control_prior: Gaussian | LinearGaussianPolicy | None = None, controller: str | None = None,
-                 smoother: str = "rts", stochastic: bool | None = None) -> None:
-        def pick(value, name: str):
-            """The caller's value, else the task's recommendation, else the library default."""
-            return task.settings.get(name, DEFAULTS[name]) if value is None else value
-
-        inference, alpha = pick(inference, "inference"), pick(alpha, "alpha")
-        alpha_update, control_prior = pick(alpha_update, "alpha_update"), pick(control_prior, "control_prior")
-        controller, stochastic = pick(controller, "controller"), pick(stochastic, "stochastic")
+                 smoother: str = "information", stochastic: bool | None = None) -> None:
+        if not isinstance(task, Task):
+            raise ValueError(f"task must be an i2c_fg.Task (e.g. i2c_fg.tasks.make('linear')), "
+                             f"got {type(task).__name__}")
+        settings: Settings = task.settings
+        inference = settings.inference if inference is None else inference
+        alpha = settings.alpha if alpha is None else alpha
+        control_prior = settings.control_prior if control_prior is None else control_prior
+        controller = settings.controller if controller is None else controller
+        stochastic = settings.stochastic if stochastic is None else stochastic
+        if alpha_update is None:
+            alpha_update = (RatioLimitedAlpha(*settings.alpha_ratio) if settings.alpha_update == "ratio_limited"
+                            else settings.alpha_update)
         self.task = task
         self.backend = resolve(inference)
         self.alpha = _checks.positive_float("alpha", alpha)
@@ -218,62 +261,70 @@ class I2C:
         if smoother not in SMOOTHERS:
             raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
         self.smoother = smoother
+        if not isinstance(stochastic, bool):
+            raise ValueError(f"stochastic must be True or False, got {stochastic!r}")
+        self.stochastic = stochastic
         self.prior = _initial_prior(task, control_prior)
-        self.graph = ControlGraph.from_task(task, self.prior, self.alpha, stochastic=bool(stochastic))
+        self.graph = ControlGraph.from_task(task, self.prior, self.alpha, stochastic=stochastic)
 
     def fit(self, iterations: int | None = None, progress: bool = False, tol: float | None = None,
-            callback: Callable[[int, Posterior, float], None] | None = None, refine: int | None = None) -> I2CResult:
+            callback: Callable[[int, Posterior, float], None] | None = None, refine: int | None = None,
+            max_time: float | None = None) -> I2CResult:
         """Run EM for ``iterations`` iterations (fewer when the relative change of
-        the expected cost falls below ``tol``), then ``refine`` iterations with the
-        feedback controller and alpha held fixed. ``progress`` prints one line per
-        iteration to stderr; ``callback(i, posterior, alpha)`` is called after each.
-        iterations and refine default to the task's settings (else 50 and 0).
+        the expected cost falls below ``tol``, or when ``max_time`` seconds have passed), then ``refine``
+        iterations with the feedback controller and alpha held fixed (also within ``max_time``).
+        ``progress`` prints one line per iteration to stderr; ``callback(i, posterior, alpha)`` is
+        called after each (i counts from 1). iterations and refine default to the task's settings.
 
         The refinement is posterior policy iteration started from the last posterior
         controller: its penalty is centred on the current controller, so the plan
         barely moves while the gains converge towards their unregularised values.
-        It matters after open-loop or expert EM, whose priors keep shrinking the gains
-        (measured on the double cart-pole: the executed feedback policy falls over after
-        120 expert iterations, and ends upright in every noisy rollout after 10 more
-        refining ones, at the planned cost).
+        It matters after open-loop or expert EM, whose priors keep shrinking the gains.
 
-        Raises NumericalError naming the iteration and time step when a covariance
-        loses definiteness or a value becomes non-finite; its ``result`` holds the
-        last successful iterate.
+        Raises NumericalError naming the (1-based) iteration and the time step when a covariance
+        loses definiteness, a value becomes non-finite or the user's functions fail numerically; its
+        ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none).
         """
         settings = self.task.settings
-        iterations = _checks.positive_int("iterations", settings.get("iterations", 50) if iterations is None
-                                          else iterations)
-        refine = _checks.positive_int("refine", settings.get("refine", 0) if refine is None else refine, minimum=0)
+        iterations = _checks.positive_int("iterations", settings.iterations if iterations is None else iterations)
+        refine = _checks.positive_int("refine", settings.refine if refine is None else refine, minimum=0)
         if tol is not None:
             tol = _checks.positive_float("tol", tol)
+        if max_time is not None:
+            max_time = _checks.positive_float("max_time", max_time)
         graph, prior = self.graph, self.prior
-        alpha = self.alpha_update.start(self.alpha, graph.with_prior(prior, self.alpha), self.backend)
+        started = time.perf_counter()
+        try:
+            alpha = self.alpha_update.start(self.alpha, graph.with_prior(prior, self.alpha), self.backend)
+        except (NumericalError, np.linalg.LinAlgError) as error:
+            raise _located(error, 0, None) from error
         records: list[tuple[float, float, float, float]] = []
-        result = None
+        result = best = None
         total = iterations + refine
         phases = [(iterations, self.controller, self.alpha_update, ""), (refine, "feedback", FixedAlpha(), " refine")]
         for count, controller, alpha_update, tag in phases:
             for _ in range(count):
-                i = len(records)
+                if max_time is not None and time.perf_counter() - started > max_time:
+                    break
+                i = len(records) + 1
                 start = time.perf_counter()
                 try:
                     graph = graph.with_prior(prior, alpha)
-                    posterior, _ = estep(graph, self.backend, self.smoother)
+                    posterior, fwd = estep(graph, self.backend, self.smoother)
                     if not np.isfinite(posterior.total_cost):
                         raise NumericalError("non-finite expected cost in the posterior")
                     new_alpha = alpha_update.update(alpha, posterior)
-                    policy = posterior.policy()
-                    new_prior = CONTROLLERS[controller](posterior, prior, policy)
-                except NumericalError as error:
-                    raise error.at_iteration(i, result) from error
-                except np.linalg.LinAlgError as error:
-                    raise NumericalError(str(error)).at_iteration(i, result) from error
+                    new_prior = CONTROLLERS[controller](posterior, prior)
+                except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
+                    raise _located(error, i, best) from error
                 elapsed = time.perf_counter() - start
                 records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed))
-                result = I2CResult(policy, posterior, _history(records), new_alpha, new_prior)
+                result = I2CResult(posterior.policy(), posterior, _history(records), new_alpha, new_prior, graph,
+                                   fwd.linearization)
+                if best is None or not posterior.log_likelihood <= best.posterior.log_likelihood:
+                    best = result
                 if progress:
-                    print(f"iter {i + 1:4d}/{total}  cost {posterior.total_cost:12.6g}  alpha {alpha:10.4g}  "
+                    print(f"iter {i:4d}/{total}  cost {posterior.total_cost:12.6g}  alpha {alpha:10.4g}  "
                           f"log p(z*) {posterior.log_likelihood:12.6g}  {1e3 * elapsed:8.2f} ms{tag}", file=sys.stderr)
                 if callback is not None:
                     callback(i, posterior, alpha)
@@ -283,6 +334,13 @@ class I2C:
                     if abs(posterior.total_cost - previous) <= tol * max(abs(previous), 1e-300):
                         break
         return result
+
+
+def _located(error: Exception, iteration: int, best) -> NumericalError:
+    """Any numerical failure inside fit as a NumericalError at its (1-based) iteration, carrying ``best``."""
+    if isinstance(error, NumericalError):
+        return error.at_iteration(iteration, best)
+    return NumericalError(f"{type(error).__name__}: {error}").at_iteration(iteration, best)
 
 
 def _history(records) -> History:
@@ -297,9 +355,7 @@ def _initial_prior(task, control_prior) -> LinearGaussianPolicy:
     if isinstance(control_prior, Gaussian):
         if control_prior.dim != du:
             raise ValueError(f"control_prior must have dimension du = {du}, got {control_prior.dim}")
-        from ._checks import symmetric_psd
-
-        symmetric_psd("control_prior cov", control_prior.cov, definite=True)
+        _checks.symmetric_psd("control_prior cov", control_prior.cov, definite=True)
         return LinearGaussianPolicy.open_loop(control_prior.mean, control_prior.cov, T, dx)
     if isinstance(control_prior, LinearGaussianPolicy):
         if (control_prior.horizon, control_prior.dim_u, control_prior.dim_x) != (T, du, dx):

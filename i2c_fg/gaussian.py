@@ -51,8 +51,7 @@ class Gaussian:
 
     def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
         """``size`` samples, [size, n], through an eigen-factor (valid for singular cov)."""
-        w, V = np.linalg.eigh(self.cov)
-        root = V * np.sqrt(np.clip(w, 0.0, None))
+        root, _ = psd_root(self.cov)
         return self.mean + rng.standard_normal((size, self.dim)) @ root.T
 
 
@@ -99,8 +98,36 @@ def psd_solve_batched(S: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.linalg.solve(np.swapaxes(L, -1, -2), Y)
 
 
+#: Eigenvalues of a PSD matrix at or below this fraction of its largest count as zero when its rank is
+#: revealed (cost weights, factor covariances). Random rank-deficient weights formed as sums of outer
+#: products sit at ~1e-17 relative; genuine directions of the built-in tasks at >= 1e-4.
+RANK_TOL = 1e-10
+
+
+def psd_root(S: np.ndarray, tol: float = RANK_TOL) -> tuple[np.ndarray, int]:
+    """A square root of a PSD matrix S [n, n] and its rank: (L [n, n], r) with L L^T = S.
+
+    The lower Cholesky factor when S is positive definite with all eigenvalues above
+    ``tol`` x the largest; otherwise the eigen-root V sqrt(Lambda) whose first n - r
+    columns (the directions at or below the tolerance) are exactly zero. The one PSD
+    square root of the library: sampling, sigma points, whitening and ranks use it.
+    """
+    lam, V = np.linalg.eigh(symmetrize(S))
+    top = float(lam[-1]) if lam.size else 0.0
+    if top <= 0.0:
+        return np.zeros_like(S), 0
+    keep = lam > tol * top
+    rank = int(keep.sum())
+    if rank == S.shape[0]:
+        L, info = lapack.dpotrf(S, lower=1, clean=1)
+        if info == 0:
+            return L, rank
+    lam = np.where(keep, lam, 0.0)
+    return V * np.sqrt(lam), rank
+
+
 class Whitener(NamedTuple):
-    """A factor E [r, n] with E^T E = W for a PSD weight W [n, n], r = rank W.
+    """A factor E [r, n] with E^T E = W for a PSD weight W [n, n], r = rank W (revealed by eigenvalues).
 
     log_pdet is log of the product of E's nonzero singular values, i.e.
     0.5 * log pdet(W); it converts densities of E z back to densities of z.
@@ -110,25 +137,50 @@ class Whitener(NamedTuple):
     log_pdet: float
 
 
-def whitener(W: np.ndarray, rank_tol: float = 1e-12) -> Whitener:
-    """Whitening factor of a PSD weight: the upper Cholesky factor when W is
-    positive definite, otherwise diag(sqrt(lambda)) V^T over its positive eigenpairs."""
+def whitener(W: np.ndarray, tol: float = RANK_TOL) -> Whitener:
+    """Whitening factor of a PSD weight: diag(sqrt(lambda)) V^T over the eigenpairs above ``tol`` x the
+    largest eigenvalue, so the row count is the numerical rank (a Cholesky that succeeds on a singular W
+    would overstate it). A zero W has rank 0: no rows."""
     n = W.shape[0]
-    L, info = lapack.dpotrf(W, lower=1, clean=1)
-    if info == 0:
-        return Whitener(np.ascontiguousarray(L.T), float(np.sum(np.log(np.diag(L)))))
-    lam, V = np.linalg.eigh(W)
-    keep = lam > rank_tol * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
+    lam, V = np.linalg.eigh(symmetrize(W))
+    top = float(lam[-1]) if lam.size else 0.0
+    keep = lam > tol * top if top > 0.0 else np.zeros(n, dtype=bool)
     E = np.sqrt(lam[keep])[:, None] * V[:, keep].T
-    log_pdet = float(0.5 * np.sum(np.log(lam[keep])))
-    return Whitener(np.ascontiguousarray(E.reshape(-1, n)), log_pdet)
+    return Whitener(np.ascontiguousarray(E.reshape(-1, n)), float(0.5 * np.sum(np.log(lam[keep]))))
+
+
+class LinearGaussian(NamedTuple):
+    """The linear Gaussian factor form y = H v + b + N(0, Omega); fields single or time-stacked (time first).
+
+    H: [..., dy, dv]; b: [..., dy]; Omega: [..., dy, dy] (PSD). Every factor of the graph, and every
+    statistical linearisation, is one of these.
+    """
+
+    H: np.ndarray
+    b: np.ndarray
+    Omega: np.ndarray
+
+
+def linear_from_moments(mu_y: np.ndarray, S_y: np.ndarray, C_xy: np.ndarray, m: np.ndarray,
+                        P: np.ndarray) -> LinearGaussian:
+    """The statistical linearisation reproducing moments of y = g(x) under N(m, P):
+
+        H = C_xy^T P^-1,   b = mu_y - H m,   Omega = S_y - H P H^T  (= S_y - H C_xy)
+
+    for one step or a stack over time: mu_y [..., dy], S_y [..., dy, dy], C_xy [..., dx, dy],
+    m [..., dx], P [..., dx, dx] positive definite (raises NotPositiveDefinite otherwise).
+    """
+    HT = psd_solve(P, C_xy) if P.ndim == 2 else psd_solve_batched(P, C_xy)
+    H = np.ascontiguousarray(np.swapaxes(HT, -1, -2))
+    Omega = symmetrize(S_y - H @ C_xy)
+    return LinearGaussian(H, mu_y - np.einsum("...ij,...j->...i", H, m), Omega)
 
 
 class NumericalError(RuntimeError):
     """Numerical trouble during a solve: a covariance lost definiteness or a value became non-finite.
 
-    iteration and time_step say where; result holds the best result reached
-    before the failure (an :class:`~i2c_fg.em.I2CResult`) when there is one.
+    iteration (1-based, as the progress lines count) and time_step say where; result holds the best
+    result reached before the failure by the EM objective (an :class:`~i2c_fg.em.I2CResult`), or None.
     """
 
     def __init__(self, message: str, time_step: int | None = None, iteration: int | None = None,

@@ -1,49 +1,61 @@
-"""The i2c factor graph on GTSAM keys X(t), U(t).
+"""The i2c factor graph on GTSAM keys X(t), U(t): an ordered collection of factor families.
 
     p(x_0) prod_{t<T} p(u_t | x_t) p(z*_t | x_t, u_t, alpha) p(x_{t+1} | x_t, u_t)  p(z*_T | x_T, alpha)
 
-One E-step linearises every factor at the forward belief (exact for affine
-factors) into a :class:`Linearization`; its linear Gaussian factor graph is
-what the RTS smoother solves and what :meth:`ControlGraph.gaussian_factor_graph`
-hands to GTSAM.
+At step t the E-step visits the families with a factor at t in the graph's order (initial, control,
+measurements, dynamics); each gives its linear Gaussian form at the forward belief (exact for
+affine families). One E-step's forms are a :class:`Linearization`, whose linear Gaussian factor
+graph is what the smoother solves and what :meth:`ControlGraph.gaussian_factor_graph` hands to GTSAM.
+Adding a kind of factor is adding a family here; the sweep does not change.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import NamedTuple
 
 import gtsam
+import numpy as np
 from gtsam.symbol_shorthand import U, X
 
-from .factors import ControlPriorFactor, CostFactor, DynamicsFactor, InitialStateFactor, LinearGaussian, TerminalFactor
+from .factors import ControlPriorFactor, CostFactor, DynamicsFactor, InitialStateFactor, to_gtsam
+from .gaussian import LinearGaussian
+
+#: The order in which a step visits the families' kinds.
+KIND_ORDER = ("initial", "control", "measurement", "dynamics")
 
 
-class Linearization(NamedTuple):
-    """The linear Gaussian factors of one E-step (time-stacked, time first).
-
-    control: u_t = K_t x_t + k_t + N(0, Sigma_t) as (H=K, b=k, Omega=Sigma), [T, du, dx];
-    cost: whitened y*_t = H tau_t + b + N(0, Omega + I / alpha), H [T, r, d];
-    dynamics: x_{t+1} = F tau_t + c + N(0, Omega + Sigma_eta), F [T, dx, d];
-    terminal: y*_T = H x_T + b + N(0, Omega + I / alpha), or None.
-    """
-
-    control: LinearGaussian
-    cost: LinearGaussian
-    dynamics: LinearGaussian
-    terminal: LinearGaussian | None
+class Linearization(dict):
+    """The linear Gaussian forms of one E-step: family index -> time-stacked LinearGaussian over its steps."""
 
 
 @dataclass(frozen=True)
 class ControlGraph:
-    """The factors of one task, control prior and inverse temperature alpha."""
+    """The factor families of one task, control prior and inverse temperature alpha.
 
-    initial: InitialStateFactor
-    control: ControlPriorFactor
-    cost: CostFactor
-    dynamics: DynamicsFactor
-    terminal: TerminalFactor | None
+    factors: the families, any order (visited by kind at each step); horizon T; dim_x, dim_u.
+    """
+
+    factors: tuple
     alpha: float
+    horizon: int
+    dim_x: int
+    dim_u: int
+
+    def __post_init__(self) -> None:
+        kinds = [f.kind for f in self.factors]
+        for kind in kinds:
+            if kind not in KIND_ORDER:
+                raise ValueError(f"unknown factor kind {kind!r}; known: {KIND_ORDER}")
+        for kind in ("initial", "control", "dynamics"):
+            if kinds.count(kind) != 1:
+                raise ValueError(f"a control graph needs exactly one {kind} family, got {kinds.count(kind)}")
+        order = sorted(range(len(self.factors)), key=lambda i: KIND_ORDER.index(kinds[i]))
+        object.__setattr__(self, "factors", tuple(self.factors[i] for i in order))
+        at = [[] for _ in range(self.horizon + 1)]
+        for i, f in enumerate(self.factors):
+            for t in f.steps:
+                at[t].append(i)
+        object.__setattr__(self, "_at", tuple(tuple(a) for a in at))
 
     @classmethod
     def from_task(cls, task, prior, alpha: float, stochastic: bool = True) -> ControlGraph:
@@ -53,43 +65,65 @@ class ControlGraph:
         if prior.horizon != T or prior.dim_x != dx or prior.dim_u != du:
             raise ValueError(f"control prior must have horizon {T}, dim_x {dx}, dim_u {du}; got "
                              f"{prior.horizon}, {prior.dim_x}, {prior.dim_u}")
-        return cls(
-            initial=InitialStateFactor(task.x0),
-            control=ControlPriorFactor.from_policy(prior),
-            cost=CostFactor.from_cost(task.cost, T, dx, du),
-            dynamics=DynamicsFactor.from_dynamics(task.dynamics, T, stochastic),
-            terminal=TerminalFactor.from_cost(task.cost, T),
-            alpha=float(alpha),
-        )
+        factors = [InitialStateFactor(task.x0), ControlPriorFactor(prior), DynamicsFactor.from_task(task, stochastic)]
+        factors += [f for f in (CostFactor.stage(task.cost, T, dx, du), CostFactor.terminal(task.cost, T, dx))
+                    if f is not None]
+        return cls(tuple(factors), float(alpha), T, dx, du)
 
     def with_prior(self, prior, alpha: float) -> ControlGraph:
         """The same task with another control prior and alpha (no other factor is rebuilt)."""
-        return replace(self, control=ControlPriorFactor.from_policy(prior), alpha=float(alpha))
+        factors = tuple(ControlPriorFactor(prior) if f.kind == "control" else f for f in self.factors)
+        return replace(self, factors=factors, alpha=float(alpha))
+
+    def with_factor(self, factor) -> ControlGraph:
+        """The graph with one more family."""
+        return replace(self, factors=(*self.factors, factor))
+
+    def at(self, t: int) -> tuple[int, ...]:
+        """Indices of the families with a factor at step t, in visiting order."""
+        return self._at[t]
+
+    def family(self, kind: str):
+        """The single family of a kind that has exactly one (initial, control, dynamics)."""
+        return next(f for f in self.factors if f.kind == kind)
 
     @property
-    def horizon(self) -> int:
-        return self.control.policy.horizon
+    def control(self) -> ControlPriorFactor:
+        return self.family("control")
 
     @property
-    def dim_x(self) -> int:
-        return self.control.policy.dim_x
+    def dynamics(self) -> DynamicsFactor:
+        return self.family("dynamics")
 
     @property
-    def dim_u(self) -> int:
-        return self.control.policy.dim_u
+    def initial(self) -> InitialStateFactor:
+        return self.family("initial")
+
+    @property
+    def costs(self) -> tuple:
+        """The cost families (stage and terminal)."""
+        return tuple(f for f in self.factors if getattr(f, "is_cost", False))
+
+    @property
+    def cost_rank(self) -> int:
+        """Cost dimensions over the whole horizon (sum of rank Theta_t, terminal included)."""
+        return sum(f.rank for f in self.costs)
 
     @property
     def is_affine(self) -> bool:
-        """True when every factor is exactly linear Gaussian and none depends on the belief."""
-        return (self.control.affine is not None and self.cost.affine is not None and self.dynamics.affine is not None
-                and (self.terminal is None or self.terminal.affine is not None))
+        """True when every family is exactly linear Gaussian and none depends on the belief."""
+        return all(f.affine is not None for f in self.factors)
 
     def exact_linearization(self) -> Linearization:
         """The linearisation of an affine graph (no belief needed)."""
         if not self.is_affine:
-            raise ValueError("the graph has nonlinear factors: linearise it with an E-step (i2c_fg.smoother.estep)")
-        return Linearization(self.control.affine, self.cost.affine, self.dynamics.affine,
-                             None if self.terminal is None else self.terminal.affine)
+            raise ValueError("the graph has nonlinear factors: linearise it with an E-step (i2c_fg.estep.estep)")
+        return Linearization({i: f.affine for i, f in enumerate(self.factors)})
+
+    @property
+    def dims(self) -> dict[int, int]:
+        """GTSAM key -> variable dimension."""
+        return {X(t): self.dim_x for t in range(self.horizon + 1)} | {U(t): self.dim_u for t in range(self.horizon)}
 
     def ordering(self) -> gtsam.Ordering:
         """x_T, u_{T-1}, x_{T-1}, ..., u_0, x_0: eliminating backwards in time yields the
@@ -104,12 +138,14 @@ class ControlGraph:
     def gaussian_factor_graph(self, lin: Linearization | None = None) -> gtsam.GaussianFactorGraph:
         """The linear Gaussian factor graph of ``lin`` (default: the exact one of an affine graph)."""
         lin = self.exact_linearization() if lin is None else lin
-        graph = gtsam.GaussianFactorGraph()
-        graph.add(self.initial.to_gtsam())
-        for t in range(self.horizon):
-            graph.add(self.control.to_gtsam(t, LinearGaussian(*(part[t] for part in lin.control))))
-            graph.add(self.cost.to_gtsam(t, LinearGaussian(*(part[t] for part in lin.cost)), self.alpha))
-            graph.add(self.dynamics.to_gtsam(t, LinearGaussian(*(part[t] for part in lin.dynamics))))
-        if self.terminal is not None:
-            graph.add(self.terminal.to_gtsam(lin.terminal, self.alpha))
+        graph, dims = gtsam.GaussianFactorGraph(), self.dims
+        for i, family in enumerate(self.factors):
+            stacked = lin[i]
+            for j, t in enumerate(family.steps):
+                graph.add(to_gtsam(family, t, LinearGaussian(*(part[j] for part in stacked)), self.alpha, dims))
         return graph
+
+
+def stack(parts: list[LinearGaussian]) -> LinearGaussian:
+    """Time-stack single-step linear forms."""
+    return LinearGaussian(*(np.stack(p) for p in zip(*parts)))

@@ -53,18 +53,24 @@ class LinearGaussianPolicy:
         cov = _checks.stacked("control cov", cov, (du, du), T)
         return cls(np.zeros((T, du, dim_x)), mean, cov)
 
-    @classmethod
-    def from_joint(cls, mean: np.ndarray, cov: np.ndarray, dim_x: int) -> LinearGaussianPolicy:
-        """The conditional p(u_t | x_t) of joint marginals N(mean_t, cov_t) of [x_t; u_t].
+    @staticmethod
+    def conditional_of_joint(mean: np.ndarray, cov: np.ndarray, dim_x: int):
+        """(K [T, du, dx], k [T, du], Sigma [T, du, du]) of p(u_t | x_t) from joint marginals of [x_t; u_t]:
+        K = Sigma_ux Sigma_xx^-1, k = mu_u - K mu_x, Sigma = Sigma_uu - K Sigma_xu (the Schur complement).
 
-        mean: [T, dx+du]; cov: [T, dx+du, dx+du].
+        mean: [T, dx+du]; cov: [T, dx+du, dx+du]. Raises NotPositiveDefinite when a Sigma_xx is not.
         """
         dx = dim_x
         Sxx, Sxu, Suu = cov[:, :dx, :dx], cov[:, :dx, dx:], cov[:, dx:, dx:]
         K = np.swapaxes(psd_solve_batched(Sxx, Sxu), 1, 2)  # (Sxx^-1 Sxu)^T = Sux Sxx^-1
         k = mean[:, dx:] - np.einsum("tux,tx->tu", K, mean[:, :dx])
-        Spi = symmetrize(Suu - K @ Sxu)
-        return cls(K, k, Spi)
+        return K, k, symmetrize(Suu - K @ Sxu)
+
+    @classmethod
+    def from_joint(cls, mean: np.ndarray, cov: np.ndarray, dim_x: int) -> LinearGaussianPolicy:
+        """The conditional p(u_t | x_t) of joint marginals N(mean_t, cov_t) of [x_t; u_t] (see
+        :meth:`conditional_of_joint`). mean: [T, dx+du]; cov: [T, dx+du, dx+du]."""
+        return cls(*cls.conditional_of_joint(mean, cov, dim_x))
 
     @property
     def horizon(self) -> int:

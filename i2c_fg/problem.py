@@ -13,9 +13,8 @@ a non-finite entry, an asymmetric or indefinite matrix or a bad horizon raises
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
-from types import MappingProxyType
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -24,6 +23,54 @@ from . import _checks
 from .gaussian import Gaussian
 
 Array = np.ndarray
+
+ALPHA_UPDATE_NAMES = ("fixed", "closed_form", "ratio_limited", "calibrated")
+CONTROLLER_NAMES = ("open_loop", "feedback", "expert", "prior")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Recommended solver settings of a task: what :class:`~i2c_fg.I2C` and its ``fit`` use for every
+    argument they are not given (a description: no solver objects).
+
+    inference: backend name; alpha: initial inverse temperature; alpha_update: one of
+    ALPHA_UPDATE_NAMES; alpha_ratio: (lower, upper) bounds of alpha_new / alpha_old for
+    "ratio_limited"; controller: one of CONTROLLER_NAMES; control_prior: None (N(0, I)), an open-loop
+    Gaussian N(mu_u, Sigma_u) or a time-varying prior (a ``LinearGaussianPolicy``); stochastic: plan with
+    the process noise (False: certainty equivalent); iterations and refine: of ``fit``.
+    """
+
+    inference: str = "cubature"
+    alpha: float = 1.0
+    alpha_update: str = "closed_form"
+    alpha_ratio: tuple[float, float] = (0.99, 1.01)
+    controller: str = "open_loop"
+    control_prior: Any = None
+    stochastic: bool = True
+    iterations: int = 50
+    refine: int = 0
+
+    def __post_init__(self) -> None:
+        _checks.positive_float("alpha", self.alpha)
+        if self.alpha_update not in ALPHA_UPDATE_NAMES:
+            raise ValueError(f"alpha_update must be one of {ALPHA_UPDATE_NAMES}, got {self.alpha_update!r}")
+        if self.controller not in CONTROLLER_NAMES:
+            raise ValueError(f"controller must be one of {CONTROLLER_NAMES}, got {self.controller!r}")
+        lower, upper = (_checks.positive_float("alpha_ratio", r) for r in self.alpha_ratio)
+        if not lower <= 1.0 <= upper:
+            raise ValueError(f"alpha_ratio must satisfy lower <= 1 <= upper, got {self.alpha_ratio}")
+        if not isinstance(self.stochastic, bool):
+            raise ValueError(f"stochastic must be True or False, got {self.stochastic!r}")
+        _checks.positive_int("iterations", self.iterations)
+        _checks.positive_int("refine", self.refine, minimum=0)
+
+    def replace(self, **changes) -> Settings:
+        """A copy with some fields changed (unknown names raise)."""
+        known = {f.name for f in fields(self)}
+        unknown = set(changes) - known
+        if unknown:
+            raise ValueError(f"unknown settings {sorted(unknown)}; known: {sorted(known)}")
+        return Settings(**{f.name: getattr(self, f.name) for f in fields(self)} | changes)
 
 
 def _freeze(array: Array) -> Array:
@@ -74,6 +121,9 @@ class LinearDynamics:
         _time_length((A, 2), (B, 2), (c, 1), (noise, 2))
         for name, value in (("A", A), ("B", B), ("c", c), ("noise_cov", noise)):
             object.__setattr__(self, name, _freeze(value))
+
+    #: Affine dynamics need no model Jacobian (their linear form is exact).
+    jacobian = None
 
     @property
     def dim_x(self) -> int:
@@ -238,8 +288,8 @@ class Task:
 
     dynamics: LinearDynamics or FunctionDynamics; cost: QuadraticCost;
     x0: Gaussian initial state (covariance positive definite); horizon: T >= 1;
-    name: for display; settings: recommended solver settings (keyword arguments
-    of :class:`~i2c_fg.I2C` and ``iterations`` of its ``fit``), used when not given;
+    name: for display; settings: recommended solver settings (:class:`Settings`), used for every
+    argument of :class:`~i2c_fg.I2C` and its ``fit`` that is not given;
     action_limits: (low [du], high [du]) that the dynamics saturate the applied
     action to (the cost sees the commanded action), or None; dt: the time step in
     seconds (for plots; 1.0 for discrete-time tasks); params: the physical parameter
@@ -251,7 +301,7 @@ class Task:
     x0: Gaussian
     horizon: int
     name: str = field(default="task", compare=False)
-    settings: Mapping[str, Any] = field(default_factory=dict, compare=False)
+    settings: Settings = field(default_factory=Settings, compare=False)
     action_limits: tuple[Array, Array] | None = None
     dt: float = 1.0
     params: Any = field(default=None, compare=False)
@@ -260,7 +310,8 @@ class Task:
     action_names: tuple[str, ...] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
+        if not isinstance(self.settings, Settings):
+            raise ValueError(f"settings must be an i2c_fg.Settings, got {type(self.settings).__name__}")
         object.__setattr__(self, "dt", _checks.positive_float("dt", self.dt))
         if self.action_limits is not None:
             low, high = self.action_limits

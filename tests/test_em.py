@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import i2c_fg as i2c
-from i2c_fg.smoother import estep
+from i2c_fg.estep import estep
 
 from conftest import to_graph, to_prior, to_task  # noqa: E402
 from reference import dense_covariance, random_problem  # noqa: E402
@@ -57,8 +57,8 @@ def test_fixed_alpha_stays_and_calibrated_alpha_is_set_from_the_prior_once():
     alphas = calibrated.history.alpha
     np.testing.assert_array_equal(alphas, alphas[0])
     # the calibration is the closed form on the simulated prior: cost dims over the prior's expected cost
+    from i2c_fg.estep import prior_marginals
     from i2c_fg.graph import ControlGraph
-    from i2c_fg.smoother import prior_marginals
 
     graph = ControlGraph.from_task(task, i2c.LinearGaussianPolicy.open_loop(np.zeros(1), 4.0 * np.eye(1), 20, 2), 1.0)
     simulated = prior_marginals(graph)
@@ -113,16 +113,19 @@ def _exploding_task(bad_iteration_calls: int):
 
 
 def test_non_finite_dynamics_are_reported_with_iteration_and_time_step_and_best_result_kept():
-    # the Task probe is call 1; each E-step then makes 10 calls: fail at iteration 2 (0-based), step 3
+    # the Task probe is call 1; each E-step then makes 10 calls: fail in the third iteration, at step 3
     task, calls = _exploding_task(bad_iteration_calls=1 + 2 * 10 + 3)
     solver = i2c.I2C(task, inference="cubature", alpha=1.0, alpha_update="fixed")
     with pytest.raises(i2c.NumericalError) as info:
         solver.fit(iterations=5)
     error = info.value
-    assert error.iteration == 2 and error.time_step == 3
+    # iterations count from 1, as the progress lines do
+    assert error.iteration == 3 and error.time_step == 3
     assert "dynamics factor" in str(error) and "non-finite" in str(error)
-    assert "EM iteration 2" in str(error) and "time step 3" in str(error)
+    assert "EM iteration 3" in str(error) and "time step 3" in str(error)
+    # the best iterate by log p(z* | alpha) is kept (fixed alpha: EM does not decrease it, so the last)
     assert error.result is not None and error.result.history.iterations == 2
+    assert error.result.posterior.log_likelihood == error.result.history.log_likelihood.max()
 
 
 def test_lost_definiteness_is_reported():
@@ -133,5 +136,5 @@ def test_lost_definiteness_is_reported():
     with pytest.raises(i2c.NumericalError) as info:
         i2c.I2C(task, alpha_update="fixed").fit(iterations=2)
     # P_1 ~ 1e180, P_2 overflows
-    assert info.value.iteration == 0 and info.value.time_step == 2
+    assert info.value.iteration == 1 and info.value.time_step == 2
     assert "non-finite" in str(info.value)

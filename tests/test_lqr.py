@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import i2c_fg as i2c
+from i2c_fg.estep import estep
 from i2c_fg.graph import ControlGraph
-from i2c_fg.smoother import estep
 
 from conftest import to_graph, to_task  # noqa: E402
 from reference import dense_covariance, dlqr_gain, random_problem  # noqa: E402

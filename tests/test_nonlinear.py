@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import i2c_fg as i2c
+from i2c_fg.estep import estep
 from i2c_fg.graph import ControlGraph
-from i2c_fg.smoother import estep
 
 from conftest import to_graph, to_prior  # noqa: E402
 from reference import random_problem  # noqa: E402
@@ -87,7 +87,7 @@ def test_user_function_with_wrong_shape_is_reported_with_factor_and_step():
     task = i2c.Task(i2c.FunctionDynamics(f, 2, 1), i2c.QuadraticCost(np.zeros(3), np.eye(3)),
                     i2c.Gaussian(np.zeros(2), np.eye(2)), 5)
     message = r"dynamics factor: function returned shape \[6, 1\] for 6 points, expected \[6, 2\]"
-    with pytest.raises(i2c.NumericalError, match=message + r".*EM iteration 0, time step 0"):
+    with pytest.raises(i2c.NumericalError, match=message + r".*EM iteration 1, time step 0"):
         i2c.I2C(task, inference="cubature").fit(iterations=1)
 
 
@@ -101,13 +101,13 @@ def test_cost_function_with_non_finite_values_is_reported():
                     i2c.Gaussian(np.array([0.0, 0.7]), 1e-6 * np.eye(2)), 8)
     with pytest.raises(i2c.NumericalError, match=r"cost factor: function returned non-finite values") as info:
         i2c.I2C(task, inference="cubature", alpha_update="fixed").fit(iterations=1)
-    assert info.value.time_step == 3 and info.value.iteration == 0
+    assert info.value.time_step == 3 and info.value.iteration == 1
 
 
 def test_certainty_equivalent_planning_ignores_the_process_noise():
     base = i2c.tasks.make("pendulum", horizon=30)
     loud = i2c.Task(i2c.FunctionDynamics(base.dynamics.f, 2, 1, noise_cov=1e-2 * np.eye(2)), base.cost, base.x0, 30)
-    prior = base.settings["control_prior"]
+    prior = base.settings.control_prior
     prior = i2c.LinearGaussianPolicy(prior.K[:30], prior.k[:30], prior.cov[:30])
     s = estep(ControlGraph.from_task(loud, prior, 0.1, stochastic=True), i2c.Cubature())[0]
     ce = estep(ControlGraph.from_task(loud, prior, 0.1, stochastic=False), i2c.Cubature())[0]

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import i2c_fg as i2c
+from i2c_fg.em import expert_prior, open_loop_prior
 from i2c_fg.tasks import pendulum
 
 
@@ -52,7 +53,7 @@ def test_other_backends_swing_up(task, inference):
 
 
 def test_expert_weight_is_one_at_the_plan_and_decays_with_mahalanobis_distance(solved):
-    expert = solved.posterior.expert_policy()
+    expert = expert_prior(solved.posterior, None)
     t = 40
     mean, cov = solved.posterior.state_mean[t], solved.posterior.state_cov[t]
     assert expert.weight(t, mean) == pytest.approx(1.0)
@@ -83,7 +84,7 @@ def test_feedback_reduces_the_spread_of_rollout_costs(task, solved):
     swing-ups), so it is used during EM, where it helps, and the feedback policy is executed.
     """
     spread = {}
-    for name, policy in [("open_loop", solved.posterior.open_loop_policy()), ("feedback", solved.policy)]:
+    for name, policy in [("open_loop", open_loop_prior(solved.posterior, None)), ("feedback", solved.policy)]:
         costs = i2c.evaluate(task, policy, rollouts=100, seed=3).costs
         spread[name] = np.percentile(costs, 90) - np.percentile(costs, 10)
     assert spread["feedback"] < 0.7 * spread["open_loop"], spread

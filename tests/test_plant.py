@@ -127,9 +127,9 @@ def test_pybullet_model_backend_equals_the_closed_form(name):
     task = i2c.tasks.make(name, horizon=15)
     alt = i2c.Task(i2c.FunctionDynamics(model, task.dim_x, 1, noise_cov=task.dynamics.noise_cov), task.cost,
                    task.x0, 15)
-    prior = task.settings["control_prior"]
+    prior = task.settings.control_prior
+    from i2c_fg.estep import estep
     from i2c_fg.graph import ControlGraph
-    from i2c_fg.smoother import estep
 
     a = estep(ControlGraph.from_task(task, prior, 1.0), i2c.Cubature())[0]
     b = estep(ControlGraph.from_task(alt, prior, 1.0), i2c.Cubature())[0]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import U, X
 
-from i2c_fg.smoother import estep
+from i2c_fg.estep import estep
 
 from conftest import to_graph  # noqa: E402
 from reference import dense_covariance, dense_precision, random_problem  # noqa: E402

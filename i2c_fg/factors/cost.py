@@ -1,91 +1,125 @@
-"""Cost factors p(z*_t | x_t, u_t, alpha) = N(z*_t; h_t(x_t, u_t), (alpha Theta_t)^-1).
+"""Cost factors p(z*_t | x_t, u_t, alpha) = N(z*_t; h_t(x_t, u_t), (alpha Theta_t)^-1), and the terminal
+cost p(z*_T | x_T, alpha) on X(T): measurements of known targets.
 
-A Gaussian measurement of the target z*_t on (X(t), U(t)) whose likelihood
-is exp(-alpha C_t / 2). Held in whitened coordinates (see
-:class:`~i2c_fg.factors.linear.WhitenedMeasurement`). With h = None (z = [x; u])
-the factor is exactly affine; otherwise it is linearised statistically at the
-forward belief of tau_t.
+The likelihood is exp(-alpha C_t / 2). Held in whitened coordinates (see
+:class:`~i2c_fg.factors.base.WhitenedMeasurement`): y*_t = E_t h_t(v) + N(0, I / alpha). With h = None
+(z = [x; u], or z_T = x) the factor is exactly affine; otherwise it is moment-matched by the backend
+at the forward belief. The terminal cost's update shapes the smoothed trajectory through the backward
+pass in every backend (the original research code lost it in its quadrature path).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
-import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import U, X
 
-from .linear import LinearGaussian, WhitenedMeasurement, jacobian_factor
+from ..gaussian import LinearGaussian
+from ..inference import checked_moments, statistical_linearization
+from ..inference.quadrature import expected_squared_distance
+from .base import Keys, WhitenedMeasurement, affine_at, step_index
 
 
 @dataclass(frozen=True)
 class CostFactor:
-    """The T stage-cost factors of a task.
+    """Cost measurements at ``steps``: on tau_t = [x_t; u_t] (stage costs) or on x_T (terminal cost).
 
-    measurement: whitened targets and weights; h: None or batched h(x, u) -> [N, dz];
-    dim_x: splits tau = [x; u]; affine: the exact linear form when h is None.
+    measurement: whitened targets and weights, one row block per step; h: None or batched
+    h(v [N, n]) -> [N, dz] of the factor's input v (tau or x); dim_x: splits tau; on_state: the
+    input is x alone; affine: the exact linear form when h is None; name: for messages.
     """
 
     measurement: WhitenedMeasurement
-    h: Callable[[np.ndarray, np.ndarray], np.ndarray] | None
+    h: Callable[[np.ndarray], np.ndarray] | None
+    steps: range | tuple[int, ...]
     dim_x: int
+    on_state: bool
     affine: LinearGaussian | None
+    name: str = "cost"
+    kind: ClassVar[str] = "measurement"
+    is_cost: ClassVar[bool] = True
 
     @classmethod
-    def from_cost(cls, cost, horizon: int, dim_x: int, dim_u: int) -> CostFactor:
+    def stage(cls, cost, horizon: int, dim_x: int, dim_u: int) -> CostFactor | None:
+        """The T stage costs of a QuadraticCost (None when every weight is zero)."""
         targets, weights = cost.targets(horizon)
         m = WhitenedMeasurement.from_weights(np.asarray(targets), np.asarray(weights))
-        affine = None
-        if cost.h is None:
-            T, r, _ = m.E.shape
-            affine = LinearGaussian(m.E, np.zeros((T, r)), np.zeros((T, r, r)))
-        return cls(m, cost.h, dim_x, affine)
+        if m.rows == 0:
+            return None
+        h = None if cost.h is None else (lambda tau, h=cost.h, dx=dim_x: h(tau[:, :dx], tau[:, dx:]))
+        return cls(m, h, range(horizon), dim_x, False, _affine(m) if cost.h is None else None, "cost")
+
+    @classmethod
+    def terminal(cls, cost, horizon: int, dim_x: int) -> CostFactor | None:
+        """The terminal cost of a QuadraticCost on x_T (None without one, or with a zero weight)."""
+        if not cost.has_terminal:
+            return None
+        m = WhitenedMeasurement.from_weights(cost.terminal_target[None], cost.terminal_weight[None])
+        if m.rows == 0:
+            return None
+        affine = _affine(m) if cost.terminal_h is None else None
+        return cls(m, cost.terminal_h, (horizon,), dim_x, True, affine, "terminal cost")
+
+    def keys(self, t: int) -> Keys:
+        return Keys((X(t),) if self.on_state else (X(t), U(t)), None)
+
+    def target(self, t: int) -> np.ndarray:
+        return self.measurement.target[step_index(self, t)]
+
+    def noise(self, t: int, alpha: float) -> np.ndarray:
+        return np.eye(self.measurement.rows) / alpha
+
+    @property
+    def rank(self) -> int:
+        """Cost dimensions over all steps (sum of rank Theta_t)."""
+        return int(self.measurement.rank.sum())
+
+    def log_normalizer(self, alpha: float) -> float:
+        """What turns the whitened innovations' log density into log p(z* | alpha): adds
+        sum_t 0.5 log pdet(Theta_t) (the Jacobian of z -> E z) and removes the zero padding rows of
+        lower-rank steps (each contributed log N(0; 0, 1/alpha))."""
+        E = self.measurement.E
+        padding = int(E.shape[0] * E.shape[1] - self.measurement.rank.sum())
+        return float(self.measurement.log_pdet.sum()) + 0.5 * padding * (np.log(2.0 * np.pi) - np.log(alpha))
 
     def function(self, t: int) -> Callable[[np.ndarray], np.ndarray]:
-        """g(tau [N, d]) = E_t h(x, u), the whitened measurement function of step t."""
-        E, dx, h = self.measurement.E[t], self.dim_x, self.h
-        return lambda tau: h(tau[:, :dx], tau[:, dx:]) @ E.T
+        """g(v [N, n]) = E_t h(v), the whitened measurement function of step t."""
+        E, h = self.measurement.E[step_index(self, t)], self.h
+        return lambda v: h(v) @ E.T
 
     def moments(self, t: int, mean: np.ndarray, cov: np.ndarray, backend):
-        """(mu, S, C) of the whitened measurement of step t under N(mean, cov) of tau_t (nonlinear h)."""
-        from ..inference import checked_moments
+        """(mu, S, C) of the whitened measurement of step t under N(mean, cov) of its input (nonlinear h)."""
+        return checked_moments(backend, self.function(t), mean, cov, self.name, t, self.measurement.rows)
 
-        return checked_moments(backend, self.function(t), mean, cov, "cost", t, self.measurement.E.shape[1])
-
-    def linearize(self, t: int, mean: np.ndarray, cov: np.ndarray, backend) -> LinearGaussian:
-        """(H, b, Omega) of step t at the belief N(mean, cov) of tau_t."""
+    def linear_at(self, t: int, mean: np.ndarray, cov: np.ndarray, backend) -> LinearGaussian:
+        """(H, b, Omega) of step t at the belief N(mean, cov) of its input."""
         if self.affine is not None:
-            return LinearGaussian(self.affine.H[t], self.affine.b[t], self.affine.Omega[t])
-        from ..inference import statistical_linearization
-
-        return statistical_linearization(backend, self.function(t), mean, cov, "cost", t,
-                                         self.measurement.E.shape[1])
+            return affine_at(self, t)
+        return statistical_linearization(backend, self.function(t), mean, cov, self.name, t,
+                                         self.measurement.rows)
 
     def expected_cost(self, mean: np.ndarray, cov: np.ndarray, backend) -> np.ndarray:
-        """E_q[C_t] under the marginals N(mean_t, cov_t) of tau_t: [T] (cost units)."""
+        """E_q[C_t] at every step under marginals N(mean_i, cov_i) of the input: [len(steps)] (no 1/2)."""
+        m = self.measurement
         if self.affine is not None:
-            return self.measurement.expected_cost(self.affine, mean, cov)
-        rule = getattr(backend, "rule", None)
+            return m.expected_cost(self.affine, mean, cov)
+        rule = backend.rule(mean.shape[1])
         if rule is not None:  # point-set backends: every step in one batched call of h
-            from ..inference.quadrature import expected_squared_distance
+            E, h = m.E, self.h
 
-            dx, E, h = self.dim_x, self.measurement.E, self.h
+            def g_all(V):
+                S, n, d = V.shape
+                Z = np.asarray(h(V.reshape(S * n, d)))
+                return np.einsum("trz,tnz->tnr", E, Z.reshape(S, n, -1))
 
-            def g_all(X):
-                T, n, d = X.shape
-                Z = np.asarray(h(X[..., :dx].reshape(T * n, dx), X[..., dx:].reshape(T * n, d - dx)))
-                return np.einsum("trz,tnz->tnr", E, Z.reshape(T, n, -1))
+            return expected_squared_distance(g_all, m.target, mean, cov, *rule)
+        lins = [self.linear_at(t, mean[i], cov[i], backend) for i, t in enumerate(self.steps)]
+        return m.expected_cost(LinearGaussian(*(np.stack(parts) for parts in zip(*lins))), mean, cov)
 
-            return expected_squared_distance(g_all, self.measurement.target, mean, cov, *rule(mean.shape[1]))
-        lins = [self.linearize(t, mean[t], cov[t], backend) for t in range(mean.shape[0])]
-        lin = LinearGaussian(*(np.stack(parts) for parts in zip(*lins)))
-        return self.measurement.expected_cost(lin, mean, cov)
 
-    def to_gtsam(self, t: int, lin: LinearGaussian, alpha: float) -> gtsam.JacobianFactor:
-        """H_x x_t + H_u u_t - (y*_t - b) ~ N(0, Omega + I / alpha)."""
-        dx = self.dim_x
-        r = lin.b.shape[0]
-        cov = lin.Omega + np.eye(r) / alpha
-        return jacobian_factor([X(t), U(t)], [lin.H[:, :dx], lin.H[:, dx:]],
-                               self.measurement.target[t] - lin.b, cov)
+def _affine(m: WhitenedMeasurement) -> LinearGaussian:
+    S, r, _ = m.E.shape
+    return LinearGaussian(m.E, np.zeros((S, r)), np.zeros((S, r, r)))

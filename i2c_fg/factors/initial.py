@@ -1,15 +1,15 @@
-"""Initial-state prior p(x_0) = N(m_0, P_0), a unary factor on X(0)."""
+"""Initial-state prior p(x_0) = N(m_0, P_0), a unary factor on X(0): the measurement m_0 = x_0 + N(0, P_0)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import ClassVar
 
-import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from ..gaussian import Gaussian
-from .linear import jacobian_factor
+from ..gaussian import Gaussian, LinearGaussian
+from .base import Keys
 
 
 @dataclass(frozen=True)
@@ -17,8 +17,19 @@ class InitialStateFactor:
     """x_0 ~ N(m_0, P_0)."""
 
     prior: Gaussian
+    kind: ClassVar[str] = "initial"
+    steps: tuple[int, ...] = (0,)
+    affine: LinearGaussian = field(init=False)
 
-    def to_gtsam(self) -> gtsam.JacobianFactor:
-        """I x_0 - m_0 ~ N(0, P_0)."""
+    def __post_init__(self) -> None:
         n = self.prior.dim
-        return jacobian_factor([X(0)], [np.eye(n)], self.prior.mean, self.prior.cov)
+        object.__setattr__(self, "affine", LinearGaussian(np.eye(n)[None], np.zeros((1, n)), np.zeros((1, n, n))))
+
+    def keys(self, t: int) -> Keys:
+        return Keys((X(0),), None)
+
+    def target(self, t: int) -> np.ndarray:
+        return self.prior.mean
+
+    def noise(self, t: int, alpha: float) -> np.ndarray:
+        return self.prior.cov

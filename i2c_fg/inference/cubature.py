@@ -34,5 +34,6 @@ class Cubature:
         xi, w = cubature_rule(d)
         return xi, w, w
 
-    def moments(self, g, m, P):
+    def moments(self, g, m, P, jacobian=None):
+        """Moments of g under N(m, P) from this rule's points (jacobian unused)."""
         return weighted_moments(g, m, P, *self.rule(m.shape[0]))

@@ -44,10 +44,12 @@ class GaussHermite:
     max_points: int = 20_000
 
     def __post_init__(self) -> None:
-        if isinstance(self.degree, bool) or not isinstance(self.degree, (int, np.integer)) or self.degree < 1:
-            raise ValueError(f"GaussHermite degree must be an integer >= 1, got {self.degree!r}")
+        # degree 1 is the single point m: zero covariance, a silently wrong E-step under process noise
+        if isinstance(self.degree, bool) or not isinstance(self.degree, (int, np.integer)) or self.degree < 2:
+            raise ValueError(f"GaussHermite degree must be an integer >= 2, got {self.degree!r}")
 
-    def moments(self, g, m, P):
+    def moments(self, g, m, P, jacobian=None):
+        """Moments of g under N(m, P) from this rule's points (jacobian unused)."""
         d = m.shape[0]
         n = self.degree**d
         if n > self.max_points:

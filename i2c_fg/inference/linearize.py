@@ -1,8 +1,8 @@
 """Linearisation: y ~ g(m) + J (x - m), so mu_y = g(m), S_y = J P J^T, C_xy = P J^T.
 
-J is the Jacobian at the mean: the function's own (an attribute ``jacobian``
-of g, set by factors whose model supplies one), this backend's ``jacobian``
-argument, or central finite differences, evaluated with g(m) in one batched
+J is the Jacobian at the mean: the model's own (the ``jacobian`` argument of
+``moments``, passed by factors whose model supplies one), else central finite
+differences, evaluated with g(m) in one batched
 call of 2d + 1 points with steps h_i = step * max(1, |m_i|).
 """
 
@@ -20,15 +20,19 @@ from .quadrature import evaluate
 class Linearize:
     """First-order (extended-Kalman) moment matching."""
 
-    jacobian: Callable[[np.ndarray], np.ndarray] | None = None
     step: float = 1e-5
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.step) and self.step > 0):
             raise ValueError(f"Linearize step must be > 0, got {self.step!r}")
 
-    def moments(self, g, m, P):
-        jac = getattr(g, "jacobian", None) or self.jacobian
+    def rule(self, d: int) -> None:
+        """Not a point-set backend."""
+        return None
+
+    def moments(self, g, m, P, jacobian: Callable[[np.ndarray], np.ndarray] | None = None):
+        """mu = g(m), S = J P J^T, C = P J^T with J the given jacobian at m or finite differences."""
+        jac = jacobian
         d = m.shape[0]
         if jac is not None:
             mu = evaluate(g, m[None])[0]

@@ -53,5 +53,6 @@ class MonteCarlo:
         xi, w = monte_carlo_rule(d, int(self.samples), int(self.seed))
         return xi, w, w
 
-    def moments(self, g, m, P):
+    def moments(self, g, m, P, jacobian=None):
+        """Moments of g under N(m, P) from this rule's points (jacobian unused)."""
         return weighted_moments(g, m, P, *self.rule(m.shape[0]))

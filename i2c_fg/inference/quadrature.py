@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.linalg import lapack
 
-from ..gaussian import NumericalError
+from ..gaussian import NumericalError, psd_root
 
 #: Negative eigenvalues of a belief covariance down to this fraction of its
 #: largest are treated as round-off and clipped when P is not positive definite.
@@ -31,11 +31,12 @@ def sqrt_cov(P: np.ndarray) -> np.ndarray:
     L, info = lapack.dpotrf(P, lower=1, clean=1)
     if info == 0:
         return L
-    lam, V = np.linalg.eigh(0.5 * (P + P.T))
-    scale = max(float(np.max(np.abs(lam), initial=0.0)), 1e-300)
-    if lam[0] < -PSD_CLIP_TOL * scale or not np.all(np.isfinite(lam)):
+    if not np.all(np.isfinite(P)):
+        raise NumericalError("belief covariance has non-finite entries")
+    lam = np.linalg.eigvalsh(0.5 * (P + P.T))
+    if lam[0] < -PSD_CLIP_TOL * max(float(np.max(np.abs(lam))), 1e-300):
         raise NumericalError(f"belief covariance is not positive semi-definite (min eigenvalue {lam[0]:.3g})")
-    return V * np.sqrt(np.clip(lam, 0.0, None))
+    return psd_root(P)[0]
 
 
 def evaluate(g: Callable[[np.ndarray], np.ndarray], X: np.ndarray) -> np.ndarray:

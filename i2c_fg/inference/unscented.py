@@ -55,5 +55,6 @@ class Unscented:
         """Unit points and (mean, covariance) weights for dimension d."""
         return unscented_rule(d, float(self.alpha), float(self.beta), float(self.kappa))
 
-    def moments(self, g, m, P):
+    def moments(self, g, m, P, jacobian=None):
+        """Moments of g under N(m, P) from this rule's points (jacobian unused)."""
         return weighted_moments(g, m, P, *self.rule(m.shape[0]))

@@ -178,7 +178,7 @@ def paper_prior(task):
     """The paper's shared control prior for the double cart-pole: N(0.01 randn, 1) (REFERENCE.md section 7)."""
     from ..policy import LinearGaussianPolicy
 
-    mu_u = task.settings["control_prior"].k
+    mu_u = task.settings.control_prior.k
     return LinearGaussianPolicy.open_loop(mu_u, np.eye(1), task.horizon, task.dim_x)
 
 
@@ -186,7 +186,7 @@ def control(quick: bool) -> tuple[list[dict], dict]:
     """Every backend with the paper's shared settings: Sigma_u = 1, alpha from 20 ratio-limited to 1 %,
     expert controller, 200 iterations (12 quick), then the task's 10 refining feedback iterations."""
     task = make("double_cartpole")
-    iterations = 12 if quick else task.settings["iterations"]
+    iterations = 12 if quick else task.settings.iterations
     backends = {"linearize": inference.Linearize(), "cubature": inference.Cubature(),
                 "unscented(1,2,0)": inference.Unscented(1.0, 2.0, 0.0), "gauss_hermite(3)": inference.GaussHermite(3)}
     if not quick:
@@ -212,7 +212,7 @@ def control(quick: bool) -> tuple[list[dict], dict]:
 
 def alpha_strategies(quick: bool) -> tuple[list[dict], dict]:
     task = make("double_cartpole")
-    iterations = 12 if quick else task.settings["iterations"]
+    iterations = 12 if quick else task.settings.iterations
     strategies = {"EM (ratio-limited closed form)": (20.0, RatioLimitedAlpha(0.99, 1.01))}
     strategies.update({f"fixed {a:g}": (a, FixedAlpha()) for a in ((5.0, 20.0) if quick else (5.0, 20.0, 50.0, 100.0))})
     rows, histories = [], {}

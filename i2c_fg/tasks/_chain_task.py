@@ -6,10 +6,9 @@ from functools import partial
 
 import numpy as np
 
-from ..em import RatioLimitedAlpha
 from ..gaussian import Gaussian
 from ..policy import LinearGaussianPolicy
-from ..problem import FunctionDynamics, QuadraticCost, Task
+from ..problem import FunctionDynamics, QuadraticCost, Settings, Task
 
 
 def chain_task(name, params, horizon, integrator, x0, x0_cov, noise, features, target, weight, terminal_features,
@@ -23,9 +22,8 @@ def chain_task(name, params, horizon, integrator, x0, x0_cov, noise, features, t
     settings = dict(settings)
     sigma_u = settings.pop("sigma_u")
     mu_u = 0.01 * np.random.default_rng(seed).standard_normal((horizon, 1))
-    settings["control_prior"] = LinearGaussianPolicy.open_loop(mu_u, sigma_u * np.eye(1), horizon, dx)
-    if settings.get("alpha_update") == "ratio_limited":
-        settings["alpha_update"] = RatioLimitedAlpha(0.99, 1.01)
+    settings = Settings(**settings,
+                        control_prior=LinearGaussianPolicy.open_loop(mu_u, sigma_u * np.eye(1), horizon, dx))
     limit = params.force_limit
     return Task(dynamics, cost, Gaussian(x0, x0_cov * np.eye(dx)), horizon, name=name, settings=settings,
                 action_limits=(np.array([-limit]), np.array([limit])), dt=params.dt, params=params,

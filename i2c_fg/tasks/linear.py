@@ -26,19 +26,14 @@ from __future__ import annotations
 import numpy as np
 
 from ..gaussian import Gaussian
-from ..problem import LinearDynamics, QuadraticCost, Task
+from ..problem import LinearDynamics, QuadraticCost, Settings, Task
 
 A = np.array([[1.1, 0.0], [0.1, 1.1]])
 B = np.array([[0.1], [0.0]])
 GOAL = np.array([1.0, -1.0])
 
-SETTINGS = {
-    "alpha": 300.0,
-    "alpha_update": "fixed",
-    "controller": "feedback",
-    "control_prior": Gaussian(np.zeros(1), 100.0 * np.eye(1)),
-    "iterations": 30,
-}
+SETTINGS = Settings(alpha=300.0, alpha_update="fixed", controller="feedback",
+                    control_prior=Gaussian(np.zeros(1), 100.0 * np.eye(1)), iterations=30)
 
 
 def make(horizon: int = 60, noise_cov: np.ndarray | None = None, x0_cov: float = 1e-12) -> Task:
@@ -51,5 +46,5 @@ def make(horizon: int = 60, noise_cov: np.ndarray | None = None, x0_cov: float =
         terminal_weight=np.diag([10.0, 10.0]),
     )
     return Task(dynamics, cost, Gaussian(np.array([5.0, 5.0]), x0_cov * np.eye(2)), horizon, name="linear",
-                settings=dict(SETTINGS), success=lambda x: bool(np.linalg.norm(x - GOAL) < 0.1),
+                settings=SETTINGS, success=lambda x: bool(np.linalg.norm(x - GOAL) < 0.1),
                 state_names=("x1", "x2"), action_names=("u",))

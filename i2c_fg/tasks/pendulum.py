@@ -42,7 +42,7 @@ import numpy as np
 
 from ..gaussian import Gaussian
 from ..policy import LinearGaussianPolicy
-from ..problem import FunctionDynamics, QuadraticCost, Task
+from ..problem import FunctionDynamics, QuadraticCost, Settings, Task
 
 G, MASS, LENGTH, DAMPING, DT, U_MAX = 9.80665, 1.0, 1.0, 0.01, 0.05, 2.0
 
@@ -73,14 +73,9 @@ def make(horizon: int = 100, seed: int = 0, noise: float = 1e-5) -> Task:
                          h=features, terminal_target=np.array([0.0, 1.0, 0.0]),
                          terminal_weight=np.diag([1.0, 100.0, 1.0]), terminal_h=terminal_features)
     mu_u = 0.01 * np.random.default_rng(seed).standard_normal((horizon, 1))
-    settings = {
-        "inference": "cubature",
-        "alpha": 1.0 / 100.0,
-        "alpha_update": "closed_form",
-        "controller": "expert",
-        "control_prior": LinearGaussianPolicy.open_loop(mu_u, 0.5 * np.eye(1), horizon, 2),
-        "iterations": 200,
-    }
+    settings = Settings(inference="cubature", alpha=1.0 / 100.0, alpha_update="closed_form", controller="expert",
+                        control_prior=LinearGaussianPolicy.open_loop(mu_u, 0.5 * np.eye(1), horizon, 2),
+                        iterations=200)
     return Task(dyn, cost, Gaussian(np.array([np.pi, 0.0]), 1e-5 * np.eye(2)), horizon, name="pendulum",
                 settings=settings, action_limits=(np.array([-U_MAX]), np.array([U_MAX])), dt=DT,
                 success=lambda x: bool(np.cos(x[0]) > 0.99 and abs(x[1]) < 0.5),
