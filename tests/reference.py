@@ -269,3 +269,139 @@ def monte_carlo_moments(g, m: np.ndarray, P: np.ndarray, samples: int, seed: int
     mean = ys.mean(0)
     dy, dx = ys - mean, xs - xs.mean(0)
     return mean, dy.T @ dy / (samples - 1), dx.T @ dy / (samples - 1)
+
+
+# --- tolerances shared by the tests (the lead moves them to conftest.py) ---------------------
+
+#: Two computations of the same closed form in float64, differing only in the order of operations.
+ROUND_OFF = 1e-12
+#: Two different backward recursions (Riccati against the homogeneous information form) over a
+#: horizon of tens of steps: gains and values meet to 2e-15 relative on the random problems.
+RECURSION = 1e-10
+
+
+# --- the unscented transform from the textbook formulas ----------------------------------------
+
+def unscented_textbook(g, m: np.ndarray, P: np.ndarray, alpha: float, beta: float,
+                       kappa: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unscented moments (mean, cov, cross) of y = g(x), x ~ N(m, P), as Julier and Uhlmann / Wan and
+    van der Merwe write them: one sigma point at a time, the mean with the mean weights W^(m) and both
+    covariances with the covariance weights W^(c).
+
+        lambda = alpha^2 (n + kappa) - n,   X_0 = m,   X_{+-i} = m +- (sqrt((n + lambda) P))_i
+        W^(m)_0 = lambda / (n + lambda),    W^(c)_0 = W^(m)_0 + (1 - alpha^2 + beta),
+        W_i = 1 / (2 (n + lambda)) for the 2n other points (both weights)
+    """
+    n = m.shape[0]
+    lam = alpha**2 * (n + kappa) - n
+    root = np.linalg.cholesky((n + lam) * P)          # columns are the sigma-point offsets
+    points = [m] + [m + root[:, i] for i in range(n)] + [m - root[:, i] for i in range(n)]
+    Wm = [lam / (n + lam)] + [1.0 / (2.0 * (n + lam))] * (2 * n)
+    Wc = [lam / (n + lam) + 1.0 - alpha**2 + beta] + [1.0 / (2.0 * (n + lam))] * (2 * n)
+    ys = [np.asarray(g(x[None, :]), dtype=float)[0] for x in points]
+    mean = sum(wi * y for wi, y in zip(Wm, ys))
+    cov = sum(wi * np.outer(y - mean, y - mean) for wi, y in zip(Wc, ys))
+    cross = sum(wi * np.outer(x - m, y - mean) for wi, x, y in zip(Wc, points, ys))
+    return mean, cov, cross
+
+
+def quadratic_function(A: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """y_k = x^T A_k x + b_k^T x + c_k for a batch [N, n]: A [dy, n, n] symmetric, b [dy, n], c [dy]."""
+    def g(x: np.ndarray) -> np.ndarray:
+        return np.einsum("ni,kij,nj->nk", x, A, x) + x @ b.T + c
+    return g
+
+
+def quadratic_gaussian_moments(A: np.ndarray, b: np.ndarray, c: np.ndarray, m: np.ndarray,
+                               P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact moments of quadratic_function(A, b, c) under x ~ N(m, P).
+
+    With x = m + e, y_k = (m^T A_k m + b_k^T m + c_k) + r_k^T e + e^T A_k e, r_k = 2 A_k m + b_k:
+    E[y_k] = m^T A_k m + b_k^T m + c_k + tr(A_k P); the odd moments of e vanish and
+    Cov(e^T A_k e, e^T A_l e) = 2 tr(A_k P A_l P) (Isserlis), so
+    Cov(y_k, y_l) = r_k^T P r_l + 2 tr(A_k P A_l P) and Cov(x, y_k) = P r_k.
+    """
+    r = 2.0 * np.einsum("kij,j->ki", A, m) + b
+    mean = np.einsum("i,kij,j->k", m, A, m) + b @ m + c + np.einsum("kij,ji->k", A, P)
+    AP = A @ P
+    cov = r @ P @ r.T + 2.0 * np.einsum("kij,lji->kl", AP, AP)
+    return mean, cov, P @ r.T
+
+
+def unscented_quadratic_cov(A: np.ndarray, b: np.ndarray, m: np.ndarray, P: np.ndarray, alpha: float,
+                            beta: float, kappa: float) -> np.ndarray:
+    """The covariance the unscented transform gives for quadratic_function(A, b, c), in closed form.
+
+    In whitened coordinates e = L xi (P = L L^T), y_k = const + g_k^T xi + xi^T D_k xi with
+    g_k = L^T r_k, D_k = L^T A_k L. The sigma points xi = 0, +-s e_i (s^2 = n + lambda) give
+    y - mu = -tr D at the centre and +-s g_i + s^2 D_ii - tr D at +-s e_i; summing with the
+    covariance weights, the coefficients of tr D_k tr D_l add up to beta - alpha^2 and
+
+        Cov_UT(y_k, y_l) = g_k^T g_l + s^2 sum_i D_k,ii D_l,ii + (beta - alpha^2) tr D_k tr D_l
+
+    against the exact g_k^T g_l + 2 tr(D_k D_l). For n = 1, kappa = 0, beta = 2 they agree.
+    """
+    n = m.shape[0]
+    s2 = alpha**2 * (n + kappa)                       # n + lambda
+    L = np.linalg.cholesky(P)
+    g = (2.0 * np.einsum("kij,j->ki", A, m) + b) @ L   # rows g_k^T = r_k^T L
+    D = np.einsum("ia,kij,jb->kab", L, A, L)
+    diag, trace = np.einsum("kii->ki", D), np.einsum("kii->k", D)
+    return g @ g.T + s2 * diag @ diag.T + (beta - alpha**2) * np.outer(trace, trace)
+
+
+# --- risk-sensitive LQR in homogeneous information form ------------------------------------------
+
+def gaussian_log_expectation(S: np.ndarray, Sigma: np.ndarray, alpha: float) -> np.ndarray:
+    """The risk-sensitive value of a quadratic under additive Gaussian noise, as a quadratic again.
+
+    V(x) = [x; 1]^T S [x; 1] with S [n+1, n+1] = [[P, -p], [-p^T, s]]; eta ~ N(0, Sigma), Sigma
+    positive definite. Returns S~ with [mu; 1]^T S~ [mu; 1] = -(2 / alpha) log E[exp(-alpha V(mu + eta) / 2)].
+
+    Writing the integrand in eta, exp(-1/2 eta^T (Sigma^-1 + alpha P) eta - alpha eta^T (P mu - p))
+    times exp(-alpha V(mu) / 2) / sqrt(det(2 pi Sigma)), the Gaussian integral in information form is
+    det(I + alpha Sigma P)^-1/2 exp(alpha^2 / 2 (P mu - p)^T Lambda^-1 (P mu - p)), Lambda = Sigma^-1 + alpha P:
+
+        V~(mu) = V(mu) - alpha (P mu - p)^T Lambda^-1 (P mu - p) + log det(I + alpha Sigma P) / alpha
+    """
+    n = Sigma.shape[0]
+    P = S[:n, :n]
+    Lam = np.linalg.inv(Sigma) + alpha * P
+    R = np.hstack([P, S[:n, n:]])                     # P mu - p = R [mu; 1]
+    out = S - alpha * R.T @ np.linalg.solve(Lam, R)
+    out[n, n] += np.linalg.slogdet(np.eye(n) + alpha * Sigma @ P)[1] / alpha
+    return 0.5 * (out + out.T)
+
+
+def risk_sensitive_lqr_homogeneous(F: np.ndarray, c: np.ndarray, W: np.ndarray, w: np.ndarray,
+                                   W_T: np.ndarray, w_T: np.ndarray, alpha: float,
+                                   Sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Gains and values of the risk-sensitive affine LQR by backups of homogeneous quadratic forms.
+
+    Stage cost tau^T W tau - 2 w^T tau = [tau; 1]^T C [tau; 1], dynamics [x'; 1] = G [tau; 1] with
+    G = [[F, c], [0, 1]], value [x; 1]^T S_t [x; 1]. Each step: S~ = gaussian_log_expectation(S_{t+1}),
+    H = C + G^T S~ G over (x, u, 1); the minimising u = -H_uu^-1 (H_ux x + H_u1); S_t is the Schur
+    complement of H_uu. Returns K [T, du, dx], k [T, du], P [T+1, dx, dx], p [T+1, dx] (P = S_xx, p = -S_x1).
+    """
+    T, dx, d = F.shape
+    S = np.zeros((dx + 1, dx + 1))
+    S[:dx, :dx], S[:dx, dx], S[dx, :dx] = W_T, -w_T, -w_T
+    Ks, ks, Ss = [], [], [S]
+    x_and_one = np.r_[np.arange(dx), d]               # indices of (x, 1) in (x, u, 1)
+    for t in range(T - 1, -1, -1):
+        C = np.zeros((d + 1, d + 1))
+        C[:d, :d], C[:d, d], C[d, :d] = W[t], -w[t], -w[t]
+        G = np.zeros((dx + 1, d + 1))
+        G[:dx, :d], G[:dx, d], G[dx, d] = F[t], c[t], 1.0
+        H = C + G.T @ gaussian_log_expectation(S, Sigma[t], alpha) @ G
+        Huu = H[dx:d, dx:d]
+        Hu_rest = H[dx:d][:, x_and_one]                # [du, dx+1]: (H_ux, H_u1)
+        gain = -np.linalg.solve(Huu, Hu_rest)          # u = gain [x; 1]
+        S = H[np.ix_(x_and_one, x_and_one)] + Hu_rest.T @ gain
+        S = 0.5 * (S + S.T)
+        Ks.append(gain[:, :dx])
+        ks.append(gain[:, dx])
+        Ss.append(S)
+    Ss = Ss[::-1]
+    return (np.array(Ks[::-1]), np.array(ks[::-1]), np.array([S[:dx, :dx] for S in Ss]),
+            np.array([-S[:dx, dx] for S in Ss]))
