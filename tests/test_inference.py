@@ -12,10 +12,20 @@ import i2c_fg as i2c
 from i2c_fg.inference import resolve, statistical_linearization
 from i2c_fg.inference.unscented import unscented_rule
 
-from reference import monte_carlo_moments, paper_example_belief, paper_example_exact, paper_example_function  # noqa
+from reference import (
+    ROUND_OFF,
+    monte_carlo_moments,
+    paper_example_belief,
+    paper_example_exact,
+    paper_example_function,
+    quadratic_function,
+    quadratic_gaussian_moments,
+    unscented_quadratic_cov,
+    unscented_textbook,
+)
 
 #: Quadrature rules that are exact for a given polynomial reproduce its moments to round-off.
-QUAD = 1e-12
+QUAD = ROUND_OFF
 
 
 def _belief(d=2, seed=0):
@@ -77,17 +87,52 @@ def test_gauss_hermite_warns_above_its_point_budget():
         i2c.GaussHermite(4).moments(lambda x: x, m, P)
 
 
-@pytest.mark.parametrize("params", [(1.0, 0.0, 0.0), (0.5, 2.0, 0.0), (1e-1, 2.0, 1.0), (1.2, 0.0, 3.0)])
-def test_unscented_weights_and_moments(params):
-    d = 3
-    xi, w_m, w_c = unscented_rule(d, *params)
-    assert w_m.sum() == pytest.approx(1.0, abs=1e-12)
-    m, P = _belief(d, seed=4)
-    # mean of a quadratic is exact for any parameters when the mean weights are used
-    mean, cov, _ = i2c.Unscented(*params).moments(lambda x: (x[:, :1] ** 2 + x[:, 1:2]), m, P)
-    assert mean[0] == pytest.approx(m[0] ** 2 + P[0, 0] + m[1], rel=1e-10)
-    lin_mean, lin_cov, lin_cross = i2c.Unscented(*params).moments(lambda x: x @ np.ones((d, 1)), m, P)
-    assert lin_cov[0, 0] == pytest.approx(P.sum(), rel=1e-10)
+def _quadratic(n: int, dy: int, seed: int):
+    """A random vector quadratic (A [dy, n, n] symmetric, b, c) and a belief N(m, P) with m far from 0."""
+    rng = np.random.default_rng(seed)
+    G = rng.standard_normal((dy, n, n))
+    m, P = _belief(n, seed)
+    return 0.5 * (G + np.swapaxes(G, 1, 2)), rng.standard_normal((dy, n)), rng.standard_normal(dy), m + 1.0, P
+
+
+@pytest.mark.parametrize("params", [(0.5, 2.0, 0.0), (1e-1, 2.0, 1.0), (1.2, 0.0, 3.0), (1.0, 2.0, 0.0)])
+def test_unscented_uses_mean_weights_for_the_mean(params):
+    """Against the textbook transform and the closed forms for a quadratic of a Gaussian.
+
+    The mean of a quadratic is exact with the mean weights for any (alpha, beta, kappa); the
+    covariance is the unscented closed form (reference.unscented_quadratic_cov), not the exact one.
+    Using the covariance weights for the mean (the research code's bug) shifts it by
+    (1 - alpha^2 + beta) g(m): measured 5.0 to 34 here, against agreement to 3e-14 relative
+    (alpha = 0.1, kappa = 1, whose centre weight is -74, loses the most digits).
+    """
+    n, dy = 3, 2
+    A, b, c, m, P = _quadratic(n, dy, seed=4)
+    g = quadratic_function(A, b, c)
+    mean, cov, cross = i2c.Unscented(*params).moments(g, m, P)
+    for got, ref in zip((mean, cov, cross), unscented_textbook(g, m, P, *params)):
+        np.testing.assert_allclose(got, ref, rtol=ROUND_OFF, atol=ROUND_OFF * np.abs(ref).max())
+    exact_mean, exact_cov, exact_cross = quadratic_gaussian_moments(A, b, c, m, P)
+    np.testing.assert_allclose(mean, exact_mean, rtol=ROUND_OFF)
+    np.testing.assert_allclose(cross, exact_cross, rtol=ROUND_OFF, atol=ROUND_OFF * np.abs(exact_cross).max())
+    np.testing.assert_allclose(cov, unscented_quadratic_cov(A, b, m, P, *params), rtol=ROUND_OFF,
+                               atol=ROUND_OFF * np.abs(exact_cov).max())
+    assert np.abs(cov - exact_cov).max() > 0.1 * np.abs(exact_cov).max()  # the UT covariance is not exact here
+    # what the bug computes: the mean with the covariance weights
+    xi, w_m, w_c = unscented_rule(n, *params)
+    Y = g(m + xi @ np.linalg.cholesky(P).T)
+    shift = np.abs(w_c @ Y - mean).max()
+    assert shift == pytest.approx(abs(1.0 - params[0] ** 2 + params[1]) * np.abs(g(m[None])[0]).max(), rel=1e-12)
+    assert shift > 0.1
+
+
+@pytest.mark.parametrize("alpha", [0.3, 0.5, 1.0, 1.7])
+def test_unscented_with_beta_2_is_exact_for_a_scalar_quadratic(alpha):
+    """n = 1, kappa = 0, beta = 2: the unscented variance of a x^2 + b x equals the exact 2 a^2 P^2 + r^2 P."""
+    A, b, c = np.array([[[1.3]]]), np.array([[-0.4]]), np.array([0.2])
+    m, P = np.array([0.8]), np.array([[0.6]])
+    mean, cov, cross = i2c.Unscented(alpha, 2.0, 0.0).moments(quadratic_function(A, b, c), m, P)
+    for got, ref in zip((mean, cov, cross), quadratic_gaussian_moments(A, b, c, m, P)):
+        np.testing.assert_allclose(got, ref, rtol=ROUND_OFF)
 
 
 def test_unscented_default_equals_cubature():
@@ -184,16 +229,15 @@ def test_exact_reference_against_monte_carlo():
         np.testing.assert_allclose(a, b, atol=2.5e-3)
 
 
-def test_statistical_linearisation_reproduces_the_moments():
-    m, P = _belief(3, seed=2)
-    g = lambda x: np.stack([np.sin(x[:, 0]) + x[:, 1] ** 2, np.tanh(x[:, 2])], 1)  # noqa: E731
-    backend = i2c.Cubature()
-    H, b, Omega = statistical_linearization(backend, g, m, P, "test", 0)
-    mean, cov, cross = backend.moments(g, m, P)
-    np.testing.assert_allclose(H @ m + b, mean, atol=1e-13)
-    np.testing.assert_allclose(H @ P @ H.T + Omega, cov, atol=1e-13)
-    np.testing.assert_allclose(P @ H.T, cross, atol=1e-13)
-    assert np.linalg.eigvalsh(Omega).min() > -1e-12
+def test_statistical_linearisation_of_a_quadratic_is_steins_gradient_and_its_residual():
+    """Gauss-Hermite(3) is exact for a quadratic's moments, so H = E[grad g] = (2 A m + b)^T
+    (Stein's lemma) and Omega = Cov(y) - H P H^T = 2 tr(A P A P), the variance the slope misses."""
+    A, b, c, m, P = _quadratic(3, 1, seed=6)
+    H, offset, Omega = statistical_linearization(i2c.GaussHermite(3), quadratic_function(A, b, c), m, P, "test", 0)
+    r = 2.0 * A[0] @ m + b[0]
+    np.testing.assert_allclose(H[0], r, rtol=1e-10)  # P^-1 through a Cholesky solve costs a few digits
+    assert offset[0] == pytest.approx(quadratic_gaussian_moments(A, b, c, m, P)[0][0] - r @ m, rel=1e-10)
+    assert Omega[0, 0] == pytest.approx(2.0 * np.trace(A[0] @ P @ A[0] @ P), rel=1e-10)
 
 
 def test_names_select_default_backends():
