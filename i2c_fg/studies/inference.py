@@ -4,7 +4,7 @@ Four parts, each writing a figure (PNG) and a table (CSV), summarised in ``summa
 
 1. ``moments_2d``: moments of the paper's 2-D example, g(x) = [sin(1.5 x_2 + 1) + 0.1 x_1,
    cos(1.5 x_2 + 1) + 0.1 x_1] under x ~ N(0, R(pi/4) diag(0.5, 0.05) R(pi/4)^T), by every backend,
-   against a large plain Monte Carlo ground truth: mean and covariance errors (Frobenius), the KL
+   against the exact moments (closed form, ``example_moments``): mean and covariance errors (Frobenius), the KL
    divergence KL(truth || fit) of the Gaussian fits, function evaluations and time.
 2. ``propagation``: one-step and ten-step propagation of beliefs N(tau_0, sigma^2 I) through the
    double cart-pole dynamics from the upright, hanging and a mid-swing state, over sigma.
@@ -43,9 +43,39 @@ def example_belief() -> tuple[np.ndarray, np.ndarray]:
     return np.zeros(2), R @ np.diag([0.5, 0.05]) @ R.T
 
 
+#: The example's constants: g(x) = [sin(a x_2 + b) + c x_1, cos(a x_2 + b) + c x_1].
+EXAMPLE_A, EXAMPLE_B, EXAMPLE_C = 1.5, 1.0, 0.1
+
+
 def example_function(x: np.ndarray) -> np.ndarray:
-    phase = 1.5 * x[:, 1] + 1.0
-    return np.stack([np.sin(phase) + 0.1 * x[:, 0], np.cos(phase) + 0.1 * x[:, 0]], axis=1)
+    phase = EXAMPLE_A * x[:, 1] + EXAMPLE_B
+    return np.stack([np.sin(phase) + EXAMPLE_C * x[:, 0], np.cos(phase) + EXAMPLE_C * x[:, 0]], axis=1)
+
+
+def example_moments(m: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The exact mean [2] and covariance [2, 2] of example_function(x) under x ~ N(m [2], P [2, 2]).
+
+    The phase theta = a x_2 + b is N(mu, v) with mu = a m_2 + b, v = a^2 P_22, and its characteristic
+    function phi(k) = E[exp(i k theta)] = exp(i k mu - k^2 v / 2) gives every trigonometric moment:
+
+        E[cos theta] + i E[sin theta] = phi(1),
+        E[cos^2 theta] = (1 + Re phi(2)) / 2,   E[sin^2 theta] = (1 - Re phi(2)) / 2,
+        E[sin theta cos theta] = Im phi(2) / 2.
+
+    With s = [sin theta, cos theta] and y = s + c x_1 [1, 1], Cov(y) = Cov(s) + c (d 1^T + 1 d^T) + c^2 P_11 1 1^T,
+    where d = Cov(x_1, s) = a P_12 E[s'(theta)] = a P_12 [E cos theta, -E sin theta] (Stein's lemma: x_1 and
+    theta are jointly Gaussian with Cov(x_1, theta) = a P_12).
+    """
+    a, b, c = EXAMPLE_A, EXAMPLE_B, EXAMPLE_C
+    mu, v = a * m[1] + b, a * a * P[1, 1]
+    phi1, phi2 = np.exp(1j * mu - v / 2), np.exp(2j * mu - 2 * v)
+    E_s = np.array([phi1.imag, phi1.real])
+    second = 0.5 * np.array([[1.0 - phi2.real, phi2.imag], [phi2.imag, 1.0 + phi2.real]])  # E[s s^T]
+    d = a * P[0, 1] * np.array([phi1.real, -phi1.imag])
+    ones = np.ones(2)
+    cov = (second - np.outer(E_s, E_s) + c * (np.outer(d, ones) + np.outer(ones, d))
+           + c * c * P[0, 0] * np.outer(ones, ones))
+    return E_s + c * m[0], cov
 
 
 def monte_carlo_truth(g, m, P, samples: int, seed: int, chunk: int = 1_000_000):
@@ -101,8 +131,7 @@ def _counted(g):
 
 def moments_2d(quick: bool) -> tuple[list[dict], dict]:
     m, P = example_belief()
-    truth_samples = 10**6 if quick else 10**7
-    truth = monte_carlo_truth(example_function, m, P, truth_samples, seed=12345)
+    truth = example_moments(m, P)
     methods = {"linearize": inference.Linearize(), "cubature": inference.Cubature(),
                "unscented(1,2,0)": inference.Unscented(1.0, 2.0, 0.0)}
     methods.update({f"gauss_hermite({p})": inference.GaussHermite(p) for p in range(2, 7)})
@@ -117,7 +146,7 @@ def moments_2d(quick: bool) -> tuple[list[dict], dict]:
         fits[name] = (mean, cov)
     rng = np.random.default_rng(0)
     samples = example_function(m + rng.standard_normal((5000, 2)) @ np.linalg.cholesky(P).T)
-    return rows, {"truth": truth, "fits": fits, "samples": samples, "truth_samples": truth_samples}
+    return rows, {"truth": truth, "fits": fits, "samples": samples}
 
 
 # ---- part 2: propagation through the double cart-pole dynamics -----------------------------------
@@ -283,7 +312,7 @@ def run(out: Path, quick: bool = False, progress: bool = True) -> dict:
                   out / "alpha.png")
     for name, rows in tables.items():
         _write_csv(out / f"{name}.csv", rows)
-    (out / "summary.md").write_text(_summary(tables, extra["truth_samples"], quick))
+    (out / "summary.md").write_text(_summary(tables, quick))
     return tables
 
 
@@ -291,7 +320,7 @@ def _pad(values: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([values, np.full(n - values.shape[0], np.nan)])
 
 
-def _summary(tables: dict, truth_samples: int, quick: bool) -> str:
+def _summary(tables: dict, quick: bool) -> str:
     prop = [r for r in tables["propagation"] if r["state"] == "mid-swing"]
     sigma_max = max(r["sigma"] for r in prop)
     prop_rows = [r for r in prop if r["sigma"] == sigma_max]
@@ -299,7 +328,7 @@ def _summary(tables: dict, truth_samples: int, quick: bool) -> str:
         "# Inference-backend study" + (" (quick mode)" if quick else ""),
         "Written by `i2c-fg study inference`" + (" --quick" if quick else "") + ". Figures: `moments_2d.png`, "
         "`propagation.png`, `convergence.png`, `alpha.png`; full tables in the CSV files beside this one.",
-        f"## 1. Moments of the paper's 2-D example (truth: {truth_samples:.0e}-sample Monte Carlo)",
+        "## 1. Moments of the paper's 2-D example (truth: exact closed form)",
         _markdown(tables["moments_2d"], ["method", "evaluations", "mean_error", "cov_error", "kl", "time_us"]),
         f"## 2. Propagation through the double cart-pole dynamics (mid-swing, sigma = {sigma_max:.3g})",
         _markdown(prop_rows, ["steps", "method", "evaluations", "mean_error", "relative_cov_error", "time_ms"]),
