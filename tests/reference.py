@@ -260,6 +260,17 @@ def paper_example_exact(m: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.nd
     return mean, cov, cross
 
 
+#: Errors of the backends on the paper's example against paper_example_exact, measured:
+#: (Frobenius norm of the mean error, of the covariance error), quoted to 4 digits.
+PAPER_EXAMPLE_ERRORS = {
+    "linearize": (0.2661, 0.2800),
+    "cubature": (2.593e-2, 0.1645),
+    "gauss_hermite(3)": (5.411e-4, 1.276e-2),
+    "gauss_hermite(4)": (1.517e-5, 1.482e-3),
+    "gauss_hermite(5)": (3.394e-7, 1.342e-4),
+}
+
+
 def monte_carlo_moments(g, m: np.ndarray, P: np.ndarray, samples: int, seed: int):
     """Plain (not standardised) Monte Carlo moments, in chunks to bound memory."""
     rng = np.random.default_rng(seed)
@@ -275,6 +286,8 @@ def monte_carlo_moments(g, m: np.ndarray, P: np.ndarray, samples: int, seed: int
 
 #: Two computations of the same closed form in float64, differing only in the order of operations.
 ROUND_OFF = 1e-12
+#: Figures measured once and quoted to 4 significant digits (measured / quoted - 1 < 5e-4).
+QUOTED = 1e-3
 #: Two different backward recursions (Riccati against the homogeneous information form) over a
 #: horizon of tens of steps: gains and values meet to 2e-15 relative on the random problems.
 RECURSION = 1e-10

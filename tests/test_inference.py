@@ -13,6 +13,8 @@ from i2c_fg.inference import resolve, statistical_linearization
 from i2c_fg.inference.unscented import unscented_rule
 
 from reference import (
+    PAPER_EXAMPLE_ERRORS,
+    QUOTED,
     ROUND_OFF,
     monte_carlo_moments,
     paper_example_belief,
@@ -137,7 +139,10 @@ def test_unscented_with_beta_2_is_exact_for_a_scalar_quadratic(alpha):
 
 def test_unscented_default_equals_cubature():
     m, P = _belief(3, seed=9)
-    g = paper_example_function_3d = lambda x: np.stack([np.sin(x[:, 0]) * x[:, 1], np.cos(x[:, 2])], 1)  # noqa
+
+    def g(x):
+        return np.stack([np.sin(x[:, 0]) * x[:, 1], np.cos(x[:, 2])], 1)
+
     for a, b in zip(i2c.Unscented().moments(g, m, P), i2c.Cubature().moments(g, m, P)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
@@ -191,33 +196,20 @@ def test_monte_carlo_is_seeded_and_converges_like_one_over_sqrt_n():
     assert 5.0 < errors[100] / errors[10_000] < 20.0, errors
 
 
-def test_paper_example_ordering_against_a_million_samples_and_exact_moments():
-    """Gauss-Hermite(4) beats cubature, which beats linearisation, for the mean and the covariance.
+def test_paper_example_errors_against_the_exact_moments():
+    """Gauss-Hermite(p) beats cubature, which beats linearisation, by the measured margins.
 
-    Measured (Frobenius norm of the error against the exact moments; against the 10^6-sample
-    Monte Carlo in brackets): linearisation mean 0.266 cov 0.280 (0.266, 0.280), cubature
-    mean 0.0259 cov 0.165 (0.0265, 0.165), Gauss-Hermite(4) mean 1.5e-5 cov 1.5e-3
-    (8.2e-4, 1.6e-3). The 10^6-sample Monte Carlo is itself 8e-4 from the exact moments,
-    which is why Gauss-Hermite's error against it is Monte Carlo noise.
+    Errors are Frobenius norms against paper_example_exact (itself checked against 2e6 samples
+    below); the figures are reference.PAPER_EXAMPLE_ERRORS.
     """
     m, P = paper_example_belief()
-    exact = paper_example_exact(m, P)
-    mc = monte_carlo_moments(paper_example_function, m, P, samples=1_000_000, seed=0)
-    assert np.linalg.norm(mc[0] - exact[0]) < 3e-3 and np.linalg.norm(mc[1] - exact[1]) < 3e-3
-    errors = {}
-    for name, backend in [("linearize", i2c.Linearize()), ("cubature", i2c.Cubature()),
-                          ("gauss_hermite4", i2c.GaussHermite(4))]:
+    exact_mean, exact_cov, _ = paper_example_exact(m, P)
+    backends = {"linearize": i2c.Linearize(), "cubature": i2c.Cubature(),
+                **{f"gauss_hermite({p})": i2c.GaussHermite(p) for p in (3, 4, 5)}}
+    for name, backend in backends.items():
         mean, cov, _ = backend.moments(paper_example_function, m, P)
-        errors[name] = {ref: (np.linalg.norm(mean - r[0]), np.linalg.norm(cov - r[1]))
-                        for ref, r in (("mc", mc), ("exact", exact))}
-    for ref in ("mc", "exact"):
-        for k in (0, 1):  # mean, covariance
-            gh, cub, lin = (errors[n][ref][k] for n in ("gauss_hermite4", "cubature", "linearize"))
-            assert gh < cub < lin, (ref, k, errors)
-    # the docstring's figures
-    assert errors["linearize"]["exact"] == pytest.approx((0.266, 0.280), abs=1e-3)
-    assert errors["cubature"]["exact"] == pytest.approx((0.0259, 0.165), abs=1e-3)
-    assert errors["gauss_hermite4"]["exact"][0] < 2e-5 and errors["gauss_hermite4"]["exact"][1] < 2e-3
+        errors = (np.linalg.norm(mean - exact_mean), np.linalg.norm(cov - exact_cov))
+        np.testing.assert_allclose(errors, PAPER_EXAMPLE_ERRORS[name], rtol=QUOTED, err_msg=name)
 
 
 def test_exact_reference_against_monte_carlo():

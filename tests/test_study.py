@@ -13,11 +13,17 @@ import i2c_fg as i2c
 from i2c_fg.cli import main
 from i2c_fg.studies import inference
 
-from reference import ROUND_OFF, paper_example_belief, paper_example_exact, paper_example_function
+from reference import (
+    PAPER_EXAMPLE_ERRORS,
+    QUOTED,
+    ROUND_OFF,
+    paper_example_belief,
+    paper_example_exact,
+    paper_example_function,
+)
 
-#: The study's table is written with Python's float repr, so it holds the errors to round-off; the
-#: measured figures below are quoted to 4 digits, hence a relative tolerance of 1e-3 on them.
-QUOTED = 1e-3
+#: The study's table is written with Python's float repr: it holds the errors to round-off.
+TABLE = 1e-9
 
 
 @pytest.fixture(scope="module")
@@ -65,18 +71,8 @@ def test_study_truth_is_the_exact_closed_form(belief):
     np.testing.assert_allclose(cov, exact_cov, rtol=0, atol=ROUND_OFF)
 
 
-# Errors (Frobenius norms) against the exact moments, measured with the closed form:
-# (mean_error, cov_error) per backend.
-MEASURED_2D_ERRORS = {
-    "linearize": (0.2661, 0.2800),
-    "cubature": (2.593e-2, 0.1645),
-    "gauss_hermite(3)": (5.411e-4, 1.276e-2),
-    "gauss_hermite(4)": (1.517e-5, 1.482e-3),
-    "gauss_hermite(5)": (3.394e-7, 1.342e-4),
-}
-
-
 def test_2d_table_holds_the_errors_against_the_exact_moments(moments_table):
+    """Gauss-Hermite(4) is 1.517e-5 (mean) and 1.482e-3 (covariance) from the truth, among the others."""
     m, P = paper_example_belief()
     exact_mean, exact_cov, _ = paper_example_exact(m, P)
     backends = {"linearize": i2c.Linearize(), "cubature": i2c.Cubature(),
@@ -85,8 +81,8 @@ def test_2d_table_holds_the_errors_against_the_exact_moments(moments_table):
         mean, cov, _ = backend.moments(paper_example_function, m, P)
         errors = (np.linalg.norm(mean - exact_mean), np.linalg.norm(cov - exact_cov))
         table = (float(moments_table[name]["mean_error"]), float(moments_table[name]["cov_error"]))
-        np.testing.assert_allclose(table, errors, rtol=1e-9, err_msg=name)
-        np.testing.assert_allclose(table, MEASURED_2D_ERRORS[name], rtol=QUOTED, err_msg=name)
+        np.testing.assert_allclose(table, errors, rtol=TABLE, err_msg=name)
+        np.testing.assert_allclose(table, PAPER_EXAMPLE_ERRORS[name], rtol=QUOTED, err_msg=name)
     # Gauss-Hermite converges geometrically: each extra node per coordinate gains well over a decade
     gh = [float(moments_table[f"gauss_hermite({p})"]["mean_error"]) for p in range(2, 7)]
     assert all(b < a / 10 for a, b in zip(gh, gh[1:])), gh
