@@ -1,35 +1,132 @@
-"""Every notebook runs end to end in fast mode, and is committed without outputs."""
+"""Every notebook runs end to end in fast mode, its claims hold for the numbers it computed, and it is
+committed without outputs.
+
+After a notebook has run, one extra cell (added to the in-memory copy only) prints the numbers its text
+makes claims about as JSON; each test checks them against a reference computed here, outside the notebook.
+"""
 
 from __future__ import annotations
 
-import os
+import json
 from pathlib import Path
 
 import nbformat
+import numpy as np
 import pytest
 from nbclient import NotebookClient
 
-NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+import i2c_fg as i2c
+
+from reference import PAPER_EXAMPLE_ERRORS, QUOTED, ROUND_OFF, paper_example_belief, paper_example_exact
+
+DIRECTORY = Path(__file__).resolve().parents[1] / "notebooks"
+MARK = "__notebook_numbers__"
+
+#: The expressions each notebook's probe cell evaluates in the notebook's namespace.
+PROBES = {
+    "01_control_as_inference": {
+        "K": "policy.K.tolist()",
+        "rts_vs_gtsam": "float(max(np.abs(post.mean - post_gtsam.mean).max(), "
+                        "np.abs(post.cov - post_gtsam.cov).max()))",
+        "precision_vs_value": "float(rel)",
+        "sigmas": "sigmas.tolist()",
+        "gaps": "{k: list(map(float, v)) for k, v in gaps.items()}",
+        "alphas": "alphas.tolist()",
+        "spread": "list(map(float, spread))",
+        "em_gaps": "list(map(float, record))",
+        "closed_alpha": "float(closed.alpha)",
+        "closed_cost": "float(closed.posterior.total_cost)",
+    },
+    "02_swing_up": {
+        "cartpole_final_cos": "float(np.cos(post.terminal.mean[1]))",
+        "cartpole_plant_success": "bool(cartpole.success(rollout.states[0, -1]))",
+        "double_final_cos": "np.cos(post2.terminal.mean[1:3]).tolist()",
+        "double_plant_success": "[bool(double.success(s[-1])) for s in rollouts.states]",
+        "frames": "len(frames)",
+        "alpha_costs": "{k: list(map(float, v)) for k, v in curves.items()}",  # the last cell's curves
+    },
+    "03_inference_study": {
+        "truth_mean": "extra['truth'][0].tolist()",
+        "truth_cov": "extra['truth'][1].tolist()",
+        "moments_2d": "{r['method']: [r['mean_error'], r['cov_error'], r['kl']] for r in study.moments_2d(QUICK)[0]}",
+    },
+}
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs_in_fast_mode(path, monkeypatch):
+def test_every_notebook_has_a_probe():
+    """A new notebook fails here until its claims are checked below."""
+    assert sorted(p.stem for p in DIRECTORY.glob("*.ipynb")) == sorted(PROBES)
+
+
+def run_notebook(stem: str, monkeypatch) -> dict:
     monkeypatch.setenv("I2C_FG_FAST", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    path = DIRECTORY / f"{stem}.ipynb"
     nb = nbformat.read(path, as_version=4)
-    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}).execute()
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
-    assert not errors
+    body = ", ".join(f"{name!r}: {expression}" for name, expression in PROBES[stem].items())
+    nb.cells.append(nbformat.v4.new_code_cell(f"import json as _json\nprint({MARK!r} + _json.dumps({{{body}}}))"))
+    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(DIRECTORY)}}).execute()
+    text = "".join(o.get("text", "") for o in nb.cells[-1].outputs if o.output_type == "stream")
+    return json.loads(text.split(MARK, 1)[1])
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_control_as_inference(monkeypatch):
+    numbers = run_notebook("01_control_as_inference", monkeypatch)
+    task = i2c.tasks.make("linear")
+    prior = i2c.LinearGaussianPolicy.open_loop(np.zeros(1), 100.0 * np.eye(1), task.horizon, task.dim_x)
+    lqr_reg, lqr = i2c.task_lqr(task, control_prior=prior, alpha=300.0), i2c.task_lqr(task)
+    # section 2: GTSAM's elimination gives RTS's posterior (measured 4e-11), and the gains are
+    # regularised LQR's computed here (GAIN_TOL of test_lqr.py), not plain LQR's
+    assert numbers["rts_vs_gtsam"] < 1e-9
+    np.testing.assert_allclose(numbers["K"], lqr_reg.K, rtol=0, atol=1e-8)
+    assert np.abs(np.array(numbers["K"]) - lqr.K).max() > 5e-5  # measured 8.6e-5 = the 1 / (alpha Sigma_u) gap
+    # section 3: the smoothed precision minus the forward one is alpha P_t (measured 6e-10: inverting
+    # covariances costs digits, as in test_lqr.py)
+    assert numbers["precision_vs_value"] < 1e-8
+    # section 4: the gap to plain LQR falls like 1 / Sigma_u for broad priors (a decade per decade)
+    for name, gap in numbers["gaps"].items():
+        slope = np.diff(np.log10(gap[-3:])) / np.diff(np.log10(numbers["sigmas"][-3:]))
+        np.testing.assert_allclose(slope, -1.0, atol=0.1, err_msg=name)
+    # and the posterior action's spread like alpha^-1/2 once the prior is broad
+    slope = np.diff(np.log10(numbers["spread"][-3:])) / np.diff(np.log10(numbers["alphas"][-3:]))
+    np.testing.assert_allclose(slope, -0.5, atol=0.05)
+    # section 5: feedback EM's gap to plain LQR falls like 1 / iteration (measured 1.00002 after 10)
+    em = np.array(numbers["em_gaps"])
+    np.testing.assert_allclose(em[-1] * len(em) / em[0], 1.0, atol=1e-3)
+    # the closed-form alpha is the number of cost dimensions (60 x 3 + 2) over the expected cost,
+    # about 0.0065 as the text says (measured 0.006454)
+    assert numbers["closed_alpha"] * numbers["closed_cost"] == pytest.approx(182.0, rel=1e-9)
+    assert numbers["closed_alpha"] == pytest.approx(0.0065, abs=1e-4)
+
+
+def test_swing_up(monkeypatch):
+    numbers = run_notebook("02_swing_up", monkeypatch)
+    # fast mode still swings the cart-pole up, in the plan (measured cos 0.9987) and on PyBullet
+    assert numbers["cartpole_final_cos"] > 0.99 and numbers["cartpole_plant_success"]
+    # the double cart-pole's plan ends upright after 40 iterations (measured 0.9906, 0.9912); its noisy
+    # rollouts in fast mode are not all upright (measured 1 of 3), so they are not asserted
+    assert min(numbers["double_final_cos"]) > 0.98
+    assert numbers["frames"] == i2c.tasks.make("double_cartpole").horizon // 50 + 1
+    # every alpha strategy lowers the expected cost (measured by 43 % to 59 % in 15 iterations)
+    for name, costs in numbers["alpha_costs"].items():
+        assert costs[-1] < 0.7 * costs[0], name
+
+
+def test_inference_study(monkeypatch):
+    numbers = run_notebook("03_inference_study", monkeypatch)
+    m, P = paper_example_belief()
+    exact_mean, exact_cov, _ = paper_example_exact(m, P)
+    np.testing.assert_allclose(numbers["truth_mean"], exact_mean, rtol=0, atol=ROUND_OFF)
+    np.testing.assert_allclose(numbers["truth_cov"], exact_cov, rtol=0, atol=ROUND_OFF)
+    for name, figures in PAPER_EXAMPLE_ERRORS.items():
+        np.testing.assert_allclose(numbers["moments_2d"][name][:2], figures, rtol=QUOTED, err_msg=name)
+    # "linearisation misses the bend entirely (KL ~ 47)": KL(truth || fit), measured 47.53
+    assert numbers["moments_2d"]["linearize"][2] == pytest.approx(47.53, rel=QUOTED)
+
+
+@pytest.mark.parametrize("path", sorted(DIRECTORY.glob("*.ipynb")), ids=lambda p: p.stem)
 def test_notebook_is_committed_without_outputs(path):
     nb = nbformat.read(path, as_version=4)
     for cell in nb.cells:
         if cell.cell_type == "code":
             assert not cell.outputs and cell.execution_count is None, f"{path.name} has outputs"
-
-
-def test_there_are_notebooks():
-    assert NOTEBOOKS
-    assert os.path.exists(NOTEBOOKS[0])
