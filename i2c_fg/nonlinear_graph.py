@@ -28,11 +28,15 @@ the posterior mean that the E-step computes.
   (zero for deterministic dynamics and for ``stochastic=False``, certainty-equivalent planning)
   is rotated onto its eigenvectors, residual V^T (x_{t+1} - f), and the directions with
   eigenvalue <= NOISE_TOL * max(1, max eigenvalue) become hard constraints
-  (``noiseModel.Constrained``): linearised, they are eliminated exactly by GTSAM's QR, which
-  makes LM reproduce the deterministic posterior mean to round-off. Their ``error`` is GTSAM's
-  penalty 1/2 mu ||r||^2 (mu = 1000), not a density: a delta has none. A tiny isotropic sigma
-  instead (1e-6) solves a relaxed problem and lost ~1e-6 accuracy (measured in the tests' module
-  docstring).
+  (``noiseModel.Constrained``): linearised, GTSAM's QR eliminates them exactly, and LM on the
+  deterministic linear task reproduces the exact posterior mean to 8.5e-10. Their ``error`` is
+  GTSAM's penalty 1/2 mu ||r||^2 (mu = PENALTY_MU), not a density: a delta has none, so on
+  trajectories that satisfy the dynamics they add nothing. A tiny isotropic sigma instead solves a
+  relaxed problem, off by ~sigma^2 (1.3e-3 at sigma = 1e-4), and from sigma = 1e-5 down GTSAM's
+  elimination reports an indeterminate system (measurements: tests/test_nonlinear_graph.py).
+- Ordering: eliminate backwards in time (x_T, u_{T-1}, x_{T-1}, ..., x_0, e.g. by
+  ``LevenbergMarquardtParams.setOrdering``); GTSAM's default COLAMD reached only 2.3e-8 on the
+  deterministic linear task with its near-hard x_0 prior (P_0 = 1e-12 I).
 - Cost features: the Jacobian of h is exact when h is None (z = [x; u], dh/dtau = I), else
   central differences, steps FD_STEP * max(1, |v_i|), all 2n + 1 points in one batched call.
 """
