@@ -43,6 +43,7 @@ the posterior mean that the E-step computes.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from functools import partial
 
@@ -52,6 +53,8 @@ from gtsam.symbol_shorthand import U, X
 
 from .policy import LinearGaussianPolicy
 from .problem import Task
+
+__all__ = ["control_error", "cost_error", "dynamics_error", "nonlinear_factor_graph"]
 
 #: Eigenvalues of a cost weight Theta_t at or below this fraction of its largest are dropped
 #: from the whitening E_t (the weight's null space carries no cost).
@@ -91,8 +94,7 @@ def nonlinear_factor_graph(task: Task, prior: LinearGaussianPolicy, alpha: float
     if (prior.horizon, prior.dim_x, prior.dim_u) != (T, dx, du):
         raise ValueError(f"prior must have horizon {T}, dim_x {dx}, dim_u {du} (the task's); got horizon "
                          f"{prior.horizon}, dim_x {prior.dim_x}, dim_u {prior.dim_u}")
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float, np.floating, np.integer)) \
-            or not (np.isfinite(alpha) and alpha > 0):
+    if isinstance(alpha, bool) or not isinstance(alpha, numbers.Real) or not (np.isfinite(alpha) and alpha > 0):
         raise ValueError(f"alpha must be a finite number > 0, got {alpha!r}")
     if not isinstance(stochastic, (bool, np.bool_)):
         raise ValueError(f"stochastic must be a bool, got {type(stochastic).__name__}")
@@ -178,7 +180,7 @@ def cost_error(E: np.ndarray, target: np.ndarray, features: Callable[[np.ndarray
     elif H is None:
         z, Jh = features(v[None])[0], None
     else:
-        z, Jh = central_differences(features, v)
+        z, Jh = _central_differences(features, v)
     if H is not None:
         J = -E if Jh is None else -E @ Jh
         col = 0
@@ -191,25 +193,25 @@ def cost_error(E: np.ndarray, target: np.ndarray, features: Callable[[np.ndarray
 # --- step models of the dynamics --------------------------------------------------------------------------
 
 
-def affine_step(task: Task, t: int, F: np.ndarray, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _affine_step(task: Task, t: int, F: np.ndarray, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """f_t = A_t x + B_t sat(u) + c_t (``task.transition``), Jacobian [A_t, B_t D], D = d sat / du."""
     return task.transition(x[None], u[None], t)[0], _through_saturation(task, F, u)
 
 
-def model_jacobian_step(task: Task, t: int, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _model_jacobian_step(task: Task, t: int, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """f_t(x, sat(u)) with the model's Jacobian at (x, sat(u)), chained through the clip."""
     u_applied = task.saturate(u[None])
     F = np.asarray(task.dynamics.jacobian(x[None], u_applied), dtype=np.float64)[0]
     return task.transition(x[None], u[None], t)[0], _through_saturation(task, F, u)
 
 
-def finite_difference_step(task: Task, t: int, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _finite_difference_step(task: Task, t: int, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """f_t(x, sat(u)) and its central-difference Jacobian (the clip included as it is)."""
     dx = x.shape[0]
-    return central_differences(lambda tau: task.transition(tau[:, :dx], tau[:, dx:], t), np.concatenate([x, u]))
+    return _central_differences(lambda tau: task.transition(tau[:, :dx], tau[:, dx:], t), np.concatenate([x, u]))
 
 
-def central_differences(g: Callable[[np.ndarray], np.ndarray], v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _central_differences(g: Callable[[np.ndarray], np.ndarray], v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """g(v) [m] and dg/dv [m, n] for batched g([N, n]) -> [N, m], from one call on 2n + 1 points."""
     n = v.shape[0]
     step = FD_STEP * np.maximum(1.0, np.abs(v))
@@ -234,10 +236,10 @@ def _step_models(task: Task) -> list[StepModel]:
     exact = task.dynamics.affine(T)
     if exact is not None:
         F = np.broadcast_to(exact[0], (T, task.dim_x, task.dim_x + task.dim_u))
-        return [partial(affine_step, task, t, np.ascontiguousarray(F[t])) for t in range(T)]
-    if getattr(task.dynamics, "jacobian", None) is not None:
-        return [partial(model_jacobian_step, task, t) for t in range(T)]
-    return [partial(finite_difference_step, task, t) for t in range(T)]
+        return [partial(_affine_step, task, t, np.ascontiguousarray(F[t])) for t in range(T)]
+    if task.dynamics.jacobian is not None:  # FunctionDynamics (affine dynamics returned above)
+        return [partial(_model_jacobian_step, task, t) for t in range(T)]
+    return [partial(_finite_difference_step, task, t) for t in range(T)]
 
 
 # --- noise models and whitening -----------------------------------------------------------------------------
