@@ -8,6 +8,11 @@ joint velocity clamp raised, inertias from the file, gravity set, the cart
 force applied by torque control every step, ``numSubSteps`` semi-implicit
 Euler substeps. A client must not be shared between threads (PyBullet never
 releases the GIL); each plant owns one and closes it with ``close()``.
+
+:class:`QuadcopterPlant` does the same for the planar quadcopter
+(:class:`~i2c_fg.tasks.quadcopter.QuadcopterParams`): three joints (x, z, psi)
+driven by the generalised forces of the thrusts and the exact damping torque.
+:func:`make_plant` builds the plant of a task from the type of its parameter object.
 """
 
 from __future__ import annotations
@@ -18,6 +23,9 @@ from typing import Protocol
 
 import numpy as np
 import pybullet
+
+from .tasks.poles import PoleChainParams
+from .tasks.quadcopter import QuadcopterParams
 
 
 def _load(urdf: str) -> tuple[int, int]:
@@ -175,3 +183,103 @@ class PyBulletDynamics:
         if self.client is not None and pybullet.isConnected(self.client):
             pybullet.disconnect(self.client)
         self.client = None
+
+
+class QuadcopterPlant:
+    """The planar quadcopter (QuadcopterParams) in PyBullet.
+
+    Joints x (prismatic), z (prismatic) and psi (about -y), so the joint state is the task's
+    state [p_x, p_y, psi, v_x, v_y, omega]. Each step applies the generalised forces
+    [-F sin psi, F cos psi, l (ū_2 - ū_1) - c I omega'] by torque control (omega' from the model,
+    which makes PyBullet's semi-implicit step reproduce the damped closed form exactly), with
+    gravity -g z, joint motors off, link and joint damping 0, the velocity clamp raised, inertias
+    from the file and one substep of dt.
+    """
+
+    def __init__(self, params: QuadcopterParams) -> None:
+        self.params = params
+        self.client, self.body = _load(params.urdf())
+        c = self.client
+        pybullet.setGravity(0, 0, -params.gravity, physicsClientId=c)
+        pybullet.setPhysicsEngineParameter(fixedTimeStep=params.dt, numSubSteps=1, physicsClientId=c)
+        names = [pybullet.getJointInfo(self.body, j, physicsClientId=c)[1].decode()
+                 for j in range(pybullet.getNumJoints(self.body, physicsClientId=c))]
+        self.joints = [names.index(name) for name in ("x", "z", "psi")]
+        self.ends_links = [names.index(name) for name in ("left_mount", "right_mount")]
+        for j in range(len(names)):
+            pybullet.changeDynamics(self.body, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                                    maxJointVelocity=1e4, physicsClientId=c)
+        for j in self.joints:
+            pybullet.setJointMotorControl2(self.body, j, pybullet.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
+        self.reset(np.zeros(6))
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        """Set the state x0 [6]; returns it as read back."""
+        x0 = np.asarray(x0, dtype=float)
+        for j in self.joints:
+            pybullet.resetJointState(self.body, j, float(x0[j]), float(x0[3 + j]), physicsClientId=self.client)
+        return self.state
+
+    @property
+    def state(self) -> np.ndarray:
+        """[p_x, p_y, psi, v_x, v_y, omega] from the joint states."""
+        states = pybullet.getJointStates(self.body, self.joints, physicsClientId=self.client)
+        return np.array([s[0] for s in states] + [s[1] for s in states])
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Apply thrusts u [2] (saturated as in the model) for one step of dt; returns the new state [6]."""
+        u = np.asarray(u, dtype=float).reshape(1, 2)
+        forces = self.params.joint_forces(self.state[None], u)[0]
+        pybullet.setJointMotorControlArray(self.body, self.joints, pybullet.TORQUE_CONTROL,
+                                           forces=[float(f) for f in forces], physicsClientId=self.client)
+        pybullet.stepSimulation(physicsClientId=self.client)
+        return self.state
+
+    def ends(self) -> np.ndarray:
+        """The sensor's noiseless reading from PyBullet's forward kinematics of the two thruster links:
+        [left end (x, z), right end (x, z), left end velocity, right end velocity] [8]."""
+        states = [pybullet.getLinkState(self.body, j, computeLinkVelocity=1, computeForwardKinematics=1,
+                                        physicsClientId=self.client) for j in self.ends_links]
+        positions = [np.array(s[0])[[0, 2]] for s in states]
+        velocities = [np.array(s[6])[[0, 2]] for s in states]
+        return np.concatenate(positions + velocities)
+
+    def mass_matrix(self, x: np.ndarray) -> np.ndarray:
+        """PyBullet's joint-space mass matrix [3, 3] at state x [6]."""
+        return np.array(pybullet.calculateMassMatrix(self.body, [float(v) for v in x[:3]],
+                                                     physicsClientId=self.client))
+
+    def render(self, width: int = 320, height: int = 240) -> np.ndarray:
+        """An RGB image [height, width, 3] of the original's 20 x 13.33 m world, seen from -y (ER_TINY_RENDERER)."""
+        view = pybullet.computeViewMatrix(cameraEyePosition=[10.0, -19.0, 20.0 / 3.0],
+                                          cameraTargetPosition=[10.0, 0.0, 20.0 / 3.0], cameraUpVector=[0, 0, 1],
+                                          physicsClientId=self.client)
+        proj = pybullet.computeProjectionMatrixFOV(fov=45, aspect=width / height, nearVal=0.5, farVal=60,
+                                                   physicsClientId=self.client)
+        _, _, rgba, _, _ = pybullet.getCameraImage(width, height, view, proj, renderer=pybullet.ER_TINY_RENDERER,
+                                                   physicsClientId=self.client)
+        return np.reshape(np.asarray(rgba, dtype=np.uint8), (height, width, 4))[:, :, :3]
+
+    def close(self) -> None:
+        if self.client is not None and pybullet.isConnected(self.client):
+            pybullet.disconnect(self.client)
+        self.client = None
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+#: The plant class of each parameter type.
+PLANTS = {PoleChainParams: PyBulletPlant, QuadcopterParams: QuadcopterPlant}
+
+
+def make_plant(task) -> Plant:
+    """A fresh PyBullet plant of ``task``'s system, chosen by the type of ``task.params``."""
+    params = getattr(task, "params", None)
+    if type(params) not in PLANTS:
+        raise ValueError(f"task {getattr(task, 'name', task)!r} has no simulated plant: its params must be one of "
+                         f"{[cls.__name__ for cls in PLANTS]}, got {type(params).__name__}")
+    return PLANTS[type(params)](params)

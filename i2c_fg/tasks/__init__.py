@@ -11,13 +11,14 @@ import inspect
 from collections.abc import Callable
 
 from ..problem import Task
-from . import cartpole, double_cartpole, linear, pendulum
+from . import cartpole, double_cartpole, linear, pendulum, quadcopter
 
 _REGISTRY: dict[str, Callable[..., Task]] = {
     "linear": linear.make,
     "pendulum": pendulum.make,
     "cartpole": cartpole.make,
     "double_cartpole": double_cartpole.make,
+    "quadcopter": quadcopter.make,
 }
 
 
