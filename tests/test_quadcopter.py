@@ -285,3 +285,14 @@ def test_model_and_pybullet_rollouts_agree_through_evaluate_with_noise():
             states[n, t + 1] = sim.step(model.actions[n, t]) + eta
     sim.close()
     np.testing.assert_allclose(states, model.states, rtol=0, atol=PLANT_TOL)
+
+
+def test_i2c_plans_the_flip_from_the_hover_prior():
+    task = i2c.tasks.make("quadcopter")
+    result = i2c.I2C(task, inference="cubature", alpha=1.0, alpha_update="closed_form", controller="expert",
+                     control_prior=quad.control_prior(100)).fit(iterations=100)
+    run = i2c.evaluate(task, result.policy, rollouts=1, seed=0, noise=False)
+    x, u = run.states[0], task.saturate(run.actions[0])
+    assert abs(x[-1, 2] - 2 * np.pi) < quad.ANGLE_TOL and task.success(x[-1])
+    hovering = quad.evaluation_cost(np.tile(quad.X0, (101, 1)), np.full((100, 2), P.hover_thrust))
+    assert hovering > 1500 and quad.evaluation_cost(x, u) < 60  # measured 47.2 after 100 iterations
