@@ -254,7 +254,12 @@ class QuadcopterParams:
                 f'<visual><origin xyz="{self.arm:.17g} 0 {0.5 * height:.17g}"/><geometry>{pad}</geometry>'
                 '<material name="right"><color rgba="0.1 0.7 0.2 1"/></material></visual></link>')
         massless = inertial(0.0, 0.0, 0.0)
-        links = ['<link name="world"/>', f'<link name="slider_x">{massless}</link>',
+        # the original's world box [0, 20] x [0, 13.33] m, drawn only (no collisions anywhere)
+        frame = "".join(f'<visual><origin xyz="{x:.17g} 0 {z:.17g}"/><geometry><box size="{sx:.17g} 0.05 {sz:.17g}"/>'
+                        '</geometry><material name="frame"><color rgba="0.6 0.6 0.6 1"/></material></visual>'
+                        for x, z, sx, sz in ((10.0, 0.0, 20.0, 0.05), (0.0, 20 / 3, 0.05, 40 / 3),
+                                             (20.0, 20 / 3, 0.05, 40 / 3)))
+        links = [f'<link name="world">{frame}</link>', f'<link name="slider_x">{massless}</link>',
                  f'<link name="slider_z">{massless}</link>', body,
                  f'<link name="left_end">{massless}</link>', f'<link name="right_end">{massless}</link>']
         joints = [f'<joint name="x" type="prismatic"><parent link="world"/><child link="slider_x"/>'
