@@ -1,0 +1,2 @@
+def cem(*a, **k):
+    raise NotImplementedError

@@ -1,0 +1,2 @@
+def me_ilqg(*a, **k):
+    raise NotImplementedError
