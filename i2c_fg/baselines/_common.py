@@ -7,7 +7,8 @@ Every baseline plans for the task's deterministic problem (certainty equivalent,
 
 Gauss-Newton expansion about a nominal trajectory (xbar, ubar), in deviations dtau_t = [dx_t; du_t]:
 
-    C_t ~ Cbar_t + l_t^T dtau + 1/2 dtau^T L_t dtau,   J_t = dh/dtau,   l_t = -2 J_t^T Theta_t e_t,   L_t = 2 J_t^T Theta_t J_t
+    C_t ~ Cbar_t + l_t^T dtau + 1/2 dtau^T L_t dtau,   J_t = dh/dtau,
+    l_t = -2 J_t^T Theta_t e_t,   L_t = 2 J_t^T Theta_t J_t
     dx_{t+1} ~ F_t dtau_t,   F_t = [A_t B_t] = d f_t(x, sat(u)) / d[x; u]
 
 F comes from the affine form of linear dynamics, else from the dynamics' own ``jacobian``, else from batched
@@ -248,7 +249,7 @@ def box_qp(H: Array, g: Array, lower: Array, upper: Array, x0: Array, max_iter: 
     x = np.clip(x0, lower, upper)
     value = 0.5 * x @ H @ x + g @ x
     factored, chol = None, None
-    for it in range(max_iter):
+    for _ in range(max_iter):
         grad = g + H @ x
         clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
         free = ~clamped

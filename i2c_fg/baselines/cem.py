@@ -67,7 +67,7 @@ def cem(task: Task, population: int = 100, elites: int | None = None, iterations
     recorder = Recorder("cem", progress)
     for _ in range(iterations):
         samples = clip(mu + sigma * rng.standard_normal((population, T, du)))
-        xs, us = rollout(task, x0, lambda t, _: samples[:, t])
+        xs, us = rollout(task, x0, lambda t, _, samples=samples: samples[:, t])
         order = np.argsort(total_cost(task, xs, us), kind="stable")[:elites]
         mu, sigma = samples[order].mean(axis=0), samples[order].std(axis=0)
         recorder.add(float(total_cost(task, *open_loop_rollout(task, mu))))

@@ -23,6 +23,8 @@ With lambda_init = 0 one iteration on a linear-quadratic task is the exact LQR s
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
 from .. import _checks
@@ -32,6 +34,7 @@ from ._common import (
     FD_STEP,
     BaselineResult,
     Recorder,
+    Sweep,
     affine_policy,
     check_task,
     expand,
@@ -46,6 +49,12 @@ from ._common import (
 
 #: The original's line-search steps.
 ALPHAS = 10.0 ** np.linspace(0.0, -3.0, 11)
+
+
+def _forward(t: int, xt: np.ndarray, x: np.ndarray, u: np.ndarray, sweep: Sweep, alphas: np.ndarray,
+             clip) -> np.ndarray:
+    """The line search's actions at time t for every step at once: xt [n_alpha, dx] -> [n_alpha, du]."""
+    return clip(u[t] + alphas[:, None] * sweep.k[t] + (xt - x[t]) @ sweep.K[t].T)
 
 
 def ilqr(task: Task, iterations: int = 200, seed: int = 0, initial_actions: np.ndarray | None = None,
@@ -96,7 +105,8 @@ def ilqr(task: Task, iterations: int = 200, seed: int = 0, initial_actions: np.n
         lam = lam * dlam
         return (lam if lam > lambda_min else 0.0), dlam
 
-    for done in range(1, iterations + 1):
+    for _ in range(iterations):
+        done += 1
         ex = expand(task, x, u, fd_step)
         bounds = (limits[0] - u, limits[1] - u) if (box and limits is not None) else None
         while True:
@@ -117,12 +127,7 @@ def ilqr(task: Task, iterations: int = 200, seed: int = 0, initial_actions: np.n
             converged = True
             break
 
-        K, k = sweep.K, sweep.k
-
-        def controller(t: int, xt: np.ndarray) -> np.ndarray:
-            return clip(u[t] + alphas[:, None] * k[t] + (xt - x[t]) @ K[t].T)
-
-        xs, us = rollout(task, x0, controller)
+        xs, us = rollout(task, x0, partial(_forward, x=x, u=u, sweep=sweep, alphas=alphas, clip=clip))
         costs = total_cost(task, xs, us)
         reduction = cost - costs
         predicted = -(alphas * sweep.dV[0] + alphas**2 * sweep.dV[1])
