@@ -25,7 +25,17 @@ from ._common import BaselineHistory, BaselineResult
 from .cem import cem
 from .ilqr import ilqr
 from .me_ilqg import me_ilqg
-from .sqp import casadi_model, sqp
+
+try:
+    from .sqp import casadi_model, sqp
+except ModuleNotFoundError as missing:  # casadi is the optional "bench" extra: everything else works without it
+    if missing.name != "casadi":
+        raise
+
+    def _needs_casadi(*args, **kwargs):
+        raise ModuleNotFoundError("i2c_fg.baselines.sqp needs casadi (pip install 'i2c_fg[bench]')")
+
+    sqp = casadi_model = _needs_casadi
 
 #: The registered baselines by name.
 METHODS: MappingProxyType[str, Callable[..., BaselineResult]] = MappingProxyType(

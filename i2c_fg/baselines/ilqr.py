@@ -7,13 +7,13 @@ search over the steps alpha in 10^linspace(0, -3, 11), all rolled out in one bat
 
     u_t = clip(ubar_t + alpha k_t + K_t (x_t - xbar_t)),   x_{t+1} = f_t(x_t, sat(u_t)),   x_0 = m_0
 
-A step is accepted when its actual cost reduction over the predicted one, -(alpha dV_1 + alpha^2 dV_2), exceeds
-``min_improvement`` (the largest accepted alpha wins). lambda follows the original's schedule: on success
-dlambda = min(dlambda / factor, 1 / factor), lambda = lambda dlambda (0 below lambda_min); on failure (a
-non-positive-definite Q~_uu or no accepted step) dlambda = max(dlambda factor, factor),
-lambda = max(lambda dlambda, lambda_min), and the run stops above lambda_max. It stops converged when an accepted
-step reduces the cost by less than ``tol_fun``, or when mean_t max_i |k_t,i| / (|ubar_t,i| + 1) < ``tol_grad``
-with lambda < 1e-5.
+A step is acceptable when its actual cost reduction over the predicted one, -(alpha dV_1 + alpha^2 dV_2), exceeds
+``min_improvement``; of those, the one that reduces the cost most is taken (the original's parallel line
+search). lambda follows the original's schedule: on success dlambda = min(dlambda / factor, 1 / factor),
+lambda = lambda dlambda (0 below lambda_min); on failure (a non-positive-definite Q~_uu or no accepted step)
+dlambda = max(dlambda factor, factor), lambda = max(lambda dlambda, lambda_min), and the run stops above
+lambda_max. It stops converged when an accepted step reduces the cost by less than ``tol_fun``, or when
+mean_t max_i |k_t,i| / (|ubar_t,i| + 1) < ``tol_grad`` with lambda < 1e-5.
 
 The returned controller is u = ubar_t + K_t (x - xbar_t) about the final trajectory with the gains of the last
 sweep; its covariance is Q~_uu,t^-1 (the Laplace width of the action's cost-to-go, not used by the mean).

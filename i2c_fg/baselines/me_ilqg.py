@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import _checks
-from ..gaussian import NotPositiveDefinite, cholesky, psd_solve_batched
+from ..gaussian import NotPositiveDefinite, psd_solve_batched
 from ..problem import Task
 from ._common import (
     FD_STEP,
@@ -97,11 +97,9 @@ class _Step:
         ex = self.ex._replace(L=self.ex.L + eta * self.prior_hessian)
         try:
             sweep = riccati(ex)
-            S = eta * inverse(sweep.Quu)
-            for St in S:
-                cholesky(St)
         except NotPositiveDefinite:
             return np.inf, None, None
+        S = eta * inverse(sweep.Quu)
         return trajectory_kl(ex.F, sweep.K, sweep.k, S, self.K_prev, self.S_prev, self.P0, self.noise), sweep, S
 
 
