@@ -81,6 +81,8 @@ QUICK_TABLE = {"pendulum": {"horizon": 40, "iterations": 5, "refine": 0},
                "cartpole": {"horizon": 50, "iterations": 3, "refine": 0}}
 QUICK_ROLLOUTS = 10
 TIME_BACKENDS = ("linearize", "cubature", "gauss_hermite:4")
+#: EM iterations timed per backend in the full paper-time sweep (Gauss-Hermite(4) is ~0.1 s per step).
+TIME_ITERATIONS = {"linearize": 10, "cubature": 10, "gauss_hermite:4": 3}
 
 
 # ---- building blocks ---------------------------------------------------------------------------
@@ -310,10 +312,10 @@ def time_cells(quick: bool = False) -> list[Cell]:
     common = {"task": "double_cartpole", "seed": ROLLOUT_SEED}
     if quick:
         common["horizon"] = 10
-    iterations = 2 if quick else 10
     cells = []
     for name in TIME_BACKENDS:
         slug = name.replace(":", "")
+        iterations = 2 if quick else TIME_ITERATIONS[name]
         cells.append(Cell(f"i2c/{slug}", "i2c_fg.sweeps.paper:i2c_time_cell",
                           {**common, "inference": name, "iterations": iterations}))
         cells.append(Cell(f"floor/{slug}", "i2c_fg.sweeps.paper:floor_cell", {**common, "inference": name}))
@@ -341,8 +343,9 @@ def time_summary(table: Table) -> str:
         + ("" if reference_name == "iLQR" else f", divided here by its linearised i2c's {paper_reference}")
         + ". Cells ran in parallel on shared cores: treat ratios as indicative; the paper's are from other code "
         "and another machine.", "",
-        "| method | points | ms / iteration | relative | paper | floor ms | floor / iteration | status |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | points | ms / iteration | relative | paper | floor ms | floor relative | floor / iteration | "
+        "status |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     entries = [(f"i2c {name}", f"i2c/{name.replace(':', '')}", f"floor/{name.replace(':', '')}", name)
                for name in TIME_BACKENDS] + [(m, f"baseline/{m}", None, m) for m in ("ilqr", "me_ilqg")]
@@ -358,6 +361,7 @@ def time_summary(table: Table) -> str:
             f"| {label} | {floor.get('points', '')} | {'' if per is None else f'{1e3 * per:.2f}'} | {relative} | "
             f"{PAPER_TIME[paper_key] / paper_reference:.2f} | "
             f"{'' if floor_time is None else f'{1e3 * floor_time:.3f}'} | "
+            f"{f'{floor_time / reference:.4f}' if floor_time is not None and reference else ''} | "
             f"{f'{floor_time / per:.3f}' if floor_time is not None and per else ''} | {row['status']} |")
     lines += _failures(table)
     return "\n".join(lines) + "\n"
