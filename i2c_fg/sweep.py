@@ -30,7 +30,7 @@ started the same way (Dask's nanny does it for OMP, MKL and OpenBLAS).
 
 Command line (hooked into ``i2c-fg sweep``)::
 
-    i2c-fg sweep NAME [--quick] [--scheduler ADDRESS] [--workers N] --out DIR
+    i2c-fg sweep NAME [--quick] [--scheduler ADDRESS] [--workers N] --out DIR [--retry-errors] [--no-progress]
 """
 
 from __future__ import annotations
@@ -52,6 +52,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from .sweeps import SWEEPS
 
 #: Columns the runner writes in front of a cell's own results.
@@ -61,6 +63,8 @@ TIMING_PREFIX = "time_"
 #: Environment of local worker processes, set before they import numpy.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+#: Runner columns read back as text, whatever they look like.
+_TEXT_COLUMNS = ("id", "status", "error", "spec")
 RESULTS, SUMMARY = "results.csv", "summary.md"
 _FUNCTION_NAME = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
 
@@ -129,8 +133,8 @@ def _flat_scalars(result: Any) -> dict[str, Scalar]:
     for key, value in result.items():
         if not isinstance(key, str) or key in RESERVED:
             raise TypeError(f"result keys must be strings other than {RESERVED}, got {key!r}")
-        if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
-            value = value.item()  # numpy scalar
+        if isinstance(value, np.generic):
+            value = value.item()
         if value is not None and not isinstance(value, (int, float, str, bool)):
             raise TypeError(f"result {key!r} must be a scalar, got {type(value).__name__}")
         values[key] = value
@@ -169,7 +173,8 @@ def _parse(text: str) -> Scalar:
 class Table(NamedTuple):
     """Rows of a sweep, sorted by cell id; columns: the runner's, then results in order of appearance.
 
-    Values are typed from their CSV text (int, float, bool, str, None for empty).
+    Values are typed from their CSV text (int, float, bool, str, None for empty), except the runner's
+    id, status, error and spec, which stay text.
     """
 
     columns: tuple[str, ...]
@@ -241,7 +246,7 @@ def _read_rows(path: Path) -> list[dict[str, Scalar]]:
         for raw in reader:
             if raw.get("status") not in ("ok", "error") or None in raw or any(v is None for v in raw.values()):
                 continue
-            rows.append({key: _parse(value) for key, value in raw.items()})
+            rows.append({key: value if key in _TEXT_COLUMNS else _parse(value) for key, value in raw.items()})
     return rows
 
 
@@ -301,7 +306,8 @@ class Sweep(NamedTuple):
 
 
 def run(cells: Sequence[Cell], out: Path, scheduler: str | None = None, workers: int = 2,
-        progress: bool | Progress = True, summary: Callable[[Table], str] | None = None) -> Table:
+        progress: bool | Progress = True, summary: Callable[[Table], str] | None = None,
+        retry_errors: bool = False) -> Table:
     """Run the cells missing from ``out/results.csv`` and return the whole table, sorted by id.
 
     cells: unique ids; out: the output directory (created); scheduler: None for
@@ -310,7 +316,9 @@ def run(cells: Sequence[Cell], out: Path, scheduler: str | None = None, workers:
     progress: True for a stderr bar, False for none, or a callable
     progress(done, total, row) called after each row is written (an exception
     it raises stops the run; the rows written so far are kept for a resume);
-    summary: markdown for ``summary.md`` from the final table (default: the table).
+    summary: markdown for ``summary.md`` from the final table (default: the table);
+    retry_errors: run again the cells recorded with status "error" (after a missing
+    package was installed or a worker died), instead of keeping their rows.
     """
     cells = list(cells)
     for cell in cells:
@@ -329,6 +337,8 @@ def run(cells: Sequence[Cell], out: Path, scheduler: str | None = None, workers:
         raise ValueError(f"out must be a directory, got the file {out}")
     out.mkdir(parents=True, exist_ok=True)
     done = _check_resume(_read_rows(out / RESULTS), cells)
+    if retry_errors:
+        done = {id: row for id, row in done.items() if row["status"] == "ok"}
     pending = [cell for cell in sorted(cells, key=lambda c: c.id) if cell.id not in done]
     report = StderrBar() if progress is True else (progress or None)
 
@@ -342,8 +352,8 @@ def run(cells: Sequence[Cell], out: Path, scheduler: str | None = None, workers:
     finally:
         rows.close()  # cancels what is still queued and shuts the local cluster down
         results.close()
-    table = Table.from_rows(results.rows)
-    table.write_csv(out / RESULTS)
+    Table.from_rows(results.rows).write_csv(out / RESULTS)
+    table = Table.read_csv(out / RESULTS)  # values typed from the text, as on a resume
     (out / SUMMARY).write_text(summary(table) if summary is not None else table.markdown())
     return table
 
@@ -370,6 +380,7 @@ def _execute(cells: list[Cell], scheduler: str | None, workers: int):
         for cell in cells:
             yield run_cell(cell)
         return
+    # distributed takes a second to import: only runs that use it pay for it
     import dask
     from distributed import Client, LocalCluster, as_completed
 
@@ -377,7 +388,7 @@ def _execute(cells: list[Cell], scheduler: str | None, workers: int):
         environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_ENV}
         with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, env=WORKER_ENV)
+                                   dashboard_address=":0", env=WORKER_ENV)
     else:
         cluster = None
     try:
@@ -411,6 +422,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="address of a running Dask scheduler, or 'serial' (default: a local cluster)")
     parser.add_argument("--workers", type=int, default=2, help="local worker processes, 0 = serial (default 2)")
     parser.add_argument("--out", type=Path, required=True, help="output directory (results.csv, summary.md)")
+    parser.add_argument("--retry-errors", action="store_true", help="run again the cells recorded as failed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return parser
 
@@ -434,7 +446,7 @@ def main(argv: list[str]) -> int:
     start = time.perf_counter()
     try:
         table = run(sweep.cells, args.out, scheduler=args.scheduler, workers=args.workers,
-                    progress=not args.no_progress, summary=sweep.summary)
+                    progress=not args.no_progress, summary=sweep.summary, retry_errors=args.retry_errors)
     except ValueError as error:
         print(f"i2c-fg sweep: {error}", file=sys.stderr)
         return 2

@@ -94,7 +94,7 @@ def test_failing_cell_is_recorded_and_the_others_complete(serial, quick_cells, t
     bad = sweep.Cell("zz/bad-task", "i2c_fg.sweeps.paper:i2c_cell",
                      {**good[0].kwargs, "task": "no_such_task"})
     missing = sweep.Cell("zz/missing", "i2c_fg.sweeps.paper:no_such_function", {})
-    with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         table = sweep.run([bad, *good, missing], tmp_path, scheduler=cluster.scheduler_address, progress=False)
     assert [row["status"] for row in table.rows] == ["ok", "ok", "error", "error"]
     assert "unknown task 'no_such_task'" in table.row("zz/bad-task")["error"]
@@ -104,6 +104,13 @@ def test_failing_cell_is_recorded_and_the_others_complete(serial, quick_cells, t
         ours = table.without_timing().row(cell.id)
         assert {k: v for k, v in ours.items() if v is not None} == reference.row(cell.id)
     assert "zz/bad-task" in (tmp_path / "summary.md").read_text()
+
+    # a resume keeps the failures unless asked to retry them: then only they run (and fail again)
+    calls = []
+    again = sweep.run([bad, *good, missing], tmp_path, scheduler="serial", retry_errors=True,
+                      progress=lambda done, total, row: calls.append(row["id"]))
+    assert sorted(calls) == ["zz/bad-task", "zz/missing"]
+    assert again.without_timing() == table.without_timing()
 
 
 def test_paper_time_quick_counts_the_backends_points(tmp_path, capsys):

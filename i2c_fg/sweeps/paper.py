@@ -311,7 +311,7 @@ def time_cells(quick: bool = False) -> list[Cell]:
     """Cells of paper-time: i2c per backend, the dynamics floor per backend, iLQR and ME-iLQG (not when quick)."""
     common = {"task": "double_cartpole", "seed": ROLLOUT_SEED}
     if quick:
-        common["horizon"] = 10
+        common["horizon"] = 5
     cells = []
     for name in TIME_BACKENDS:
         slug = name.replace(":", "")
