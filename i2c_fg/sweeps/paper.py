@@ -341,8 +341,8 @@ def time_summary(table: Table) -> str:
         f"floor (T batched calls of f on the backend's own number of points, fastest of 5), relative to "
         f"{reference_name}. The paper's ratios are relative to iLQR"
         + ("" if reference_name == "iLQR" else f", divided here by its linearised i2c's {paper_reference}")
-        + ". Cells ran in parallel on shared cores: treat ratios as indicative; the paper's are from other code "
-        "and another machine.", "",
+        + ". Wall times depend on what else the cores run (run with --workers 1 on a quiet machine for "
+        "timing); the paper's ratios are from other code and another machine, not the same experiment.", "",
         "| method | points | ms / iteration | relative | paper | floor ms | floor relative | floor / iteration | "
         "status |",
         "|---|---|---|---|---|---|---|---|---|",
