@@ -27,6 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .gaussian import psd_solve, symmetrize
+from .rollout import AffineModel, rollout
 
 
 class LQRSolution(NamedTuple):
@@ -42,14 +43,13 @@ class LQRSolution(NamedTuple):
     c: np.ndarray
 
     def rollout(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The noiseless closed-loop trajectory from x0: x [T+1, dx], u [T, du]."""
-        T, du, dx = self.K.shape
-        x, u = np.empty((T + 1, dx)), np.empty((T, du))
-        x[0] = x0
-        for t in range(T):
-            u[t] = self.K[t] @ x[t] + self.k[t]
-            x[t + 1] = self.F[t] @ np.concatenate([x[t], u[t]]) + self.c[t]
-        return x, u
+        """The noiseless closed-loop trajectory from x0 [dx]: x [T+1, dx], u [T, du] (x0 [N, dx]: a batch,
+        x [N, T+1, dx], u [N, T, du]); without action limits, as the Riccati recursion assumes."""
+
+        def feedback(t: int, x: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+            return x @ self.K[t].T + self.k[t]
+
+        return rollout(AffineModel(self.F, self.c), feedback, x0)
 
 
 def solve_lqr(F: np.ndarray, c: np.ndarray, W: np.ndarray, w: np.ndarray, W_T: np.ndarray, w_T: np.ndarray,

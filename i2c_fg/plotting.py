@@ -11,62 +11,98 @@ from collections.abc import Sequence
 import matplotlib.pyplot as plt
 import numpy as np
 
+BAND = "\u00b12\u03c3"  # the label of every uncertainty band: mean +- 2 standard deviations
+
 
 def trajectory(posterior, dt: float = 1.0, state_names: Sequence[str] | None = None,
                action_names: Sequence[str] | None = None, reference: tuple[np.ndarray, np.ndarray] | None = None,
-               reference_label: str = "LQR"):
-    """Smoothed state and action means with 2-sigma bands; optional reference trajectory (x [T+1, dx], u [T, du])."""
+               reference_label: str = "LQR", title: str | None = None, note: str | None = None):
+    """Smoothed state and action means with +-2 sigma bands; optional reference trajectory (x [T+1, dx], u [T, du]).
+
+    title: the figure title (default: what the panels show); note: a caption under the panels
+    (e.g. how a force command maps to newtons).
+    """
     xm, xc = posterior.state_mean, posterior.state_cov
     um, uc = posterior.action_mean, posterior.action_cov
     dx, du = xm.shape[1], um.shape[1]
     state_names = state_names or [f"x{i}" for i in range(dx)]
     action_names = action_names or [f"u{i}" for i in range(du)]
-    fig, axes = plt.subplots(dx + du, 1, figsize=(7, 1.8 * (dx + du)), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(dx + du, 1, figsize=(7, 1.8 * (dx + du) + 0.8), sharex=True, squeeze=False)
     tx, tu = dt * np.arange(xm.shape[0]), dt * np.arange(um.shape[0])
     series = [(tx, xm[:, i], np.sqrt(np.maximum(xc[:, i, i], 0)), state_names[i], i) for i in range(dx)]
     series += [(tu, um[:, j], np.sqrt(np.maximum(uc[:, j, j], 0)), action_names[j], dx + j) for j in range(du)]
     for time, mean, std, name, row in series:
         ax = axes[row, 0]
-        ax.plot(time, mean, color="C0", label="i2c posterior")
-        ax.fill_between(time, mean - 2 * std, mean + 2 * std, color="C0", alpha=0.25, linewidth=0)
+        ax.plot(time, mean, color="C0", label="i2c posterior mean")
+        ax.fill_between(time, mean - 2 * std, mean + 2 * std, color="C0", alpha=0.25, linewidth=0,
+                        label=f"posterior {BAND}")
         if reference is not None:
             ref = reference[0][:, row] if row < dx else reference[1][:, row - dx]
-            ax.plot(time, ref, "--", color="C3", label=reference_label)
+            ax.plot(dt * np.arange(ref.shape[0]), ref, "--", color="C3", label=reference_label)
         ax.set_ylabel(name)
     axes[0, 0].legend(loc="best", fontsize=8)
-    axes[-1, 0].set_xlabel("time" if dt == 1.0 else "time [s]")
-    fig.tight_layout()
+    axes[-1, 0].set_xlabel("time step" if dt == 1.0 else "time [s]")
+    fig.suptitle(title or f"smoothed states and actions (mean, {BAND} band)", fontsize=10)
+    if note:
+        fig.text(0.01, 0.005, note, fontsize=8, va="bottom")
+    fig.tight_layout(rect=(0, 0.03 if note else 0, 1, 1))
     return fig
 
 
-def history(hist):
-    """Expected cost (log scale) and alpha per EM iteration."""
-    fig, (ax_cost, ax_alpha) = plt.subplots(1, 2, figsize=(9, 3))
+def _readable(ax, values: np.ndarray) -> None:
+    """Log scale only when the positive series spans more than a decade; otherwise a linear axis whose
+    ticks carry an offset, so a nearly constant series reads as its variation, not as one repeated label."""
+    values = np.asarray(values, dtype=np.float64)
+    finite = values[np.isfinite(values)]
+    if finite.size and np.all(finite > 0) and finite.max() > 10.0 * finite.min():
+        ax.set_yscale("log")
+    else:
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4), useOffset=True)
+
+
+def history(hist, refine_from: int | None = None, title: str | None = None):
+    """Expected cost, alpha and log p(z* | alpha) per EM iteration.
+
+    refine_from: the index of the first refining iteration (shaded), None when there is none.
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
     it = np.arange(1, hist.iterations + 1)
-    ax_cost.semilogy(it, hist.cost)
-    ax_cost.set_xlabel("EM iteration")
-    ax_cost.set_ylabel("expected cost")
-    ax_alpha.semilogy(it, hist.alpha, color="C1")
-    ax_alpha.set_xlabel("EM iteration")
-    ax_alpha.set_ylabel("alpha (inverse temperature)")
+    panels = [(hist.cost, "expected cost E_q[C]", "C0"), (hist.alpha, "alpha (inverse temperature)", "C1"),
+              (hist.log_likelihood, "log p(z* | alpha)", "C2")]
+    for ax, (values, label, color) in zip(axes, panels):
+        ax.plot(it, values, color=color, marker="." if hist.iterations <= 30 else None)
+        _readable(ax, values)
+        if refine_from is not None and refine_from < hist.iterations:
+            ax.axvspan(refine_from + 0.5, hist.iterations + 0.5, color="0.85", zorder=0,
+                       label="refine (feedback, alpha fixed)")
+            ax.legend(fontsize=7, loc="best")
+        ax.set_xlabel("EM iteration")
+        ax.set_title(label, fontsize=9)
+    fig.suptitle(title or "EM history", fontsize=10)
     fig.tight_layout()
     return fig
 
 
-def gains(policy, reference=None, reference_label: str = "LQR", dt: float = 1.0):
-    """Every entry of the feedback gains K_t [T, du, dx] over time, with an optional reference [T, du, dx]."""
+def gains(policy, reference=None, reference_label: str = "LQR", dt: float = 1.0,
+          state_names: Sequence[str] | None = None, action_names: Sequence[str] | None = None):
+    """Every entry of the feedback gains K_t [T, du, dx] over time, labelled by the state each multiplies,
+    with an optional reference [T, du, dx]."""
     T, du, dx = policy.K.shape
-    fig, axes = plt.subplots(du, 1, figsize=(7, 2.4 * du), squeeze=False, sharex=True)
+    state_names = state_names or [f"x{i}" for i in range(dx)]
+    action_names = action_names or [f"u{j}" for j in range(du)]
+    fig, axes = plt.subplots(du, 1, figsize=(7, 2.6 * du + 0.5), squeeze=False, sharex=True)
     time = dt * np.arange(T)
     for j in range(du):
         ax = axes[j, 0]
         for i in range(dx):
-            ax.plot(time, policy.K[:, j, i], color=f"C{i}", label=f"i2c K[{j},{i}]")
+            ax.plot(time, policy.K[:, j, i], color=f"C{i}", label=f"i2c, on {state_names[i]}")
             if reference is not None:
-                ax.plot(time, reference[:, j, i], "--", color=f"C{i}", alpha=0.8, label=f"{reference_label} K[{j},{i}]")
-        ax.set_ylabel(f"gain on u{j}")
+                ax.plot(time, reference[:, j, i], "--", color=f"C{i}", alpha=0.8,
+                        label=f"{reference_label}, on {state_names[i]}")
+        ax.set_ylabel(f"gain of {action_names[j]}", fontsize=8)
         ax.legend(fontsize=7, ncol=2)
-    axes[-1, 0].set_xlabel("time" if dt == 1.0 else "time [s]")
+    axes[-1, 0].set_xlabel("time step" if dt == 1.0 else "time [s]")
+    fig.suptitle("feedback gains K_t of u_t = K_t x_t + k_t, one curve per state", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -96,12 +132,93 @@ def curves(x, ys: dict, xlabel: str, ylabel: str, logy: bool = False, logx: bool
     return fig
 
 
-def gif(frames, path, fps: int = 20) -> None:
-    """Write RGB frames [H, W, 3] (uint8) as a looping GIF."""
+def gif(frames, path, durations_ms: int | Sequence[int] = 50) -> None:
+    """Write RGB frames [H, W, 3] (uint8) as a looping GIF; durations_ms: one per frame, or one for all.
+
+    GIF stores durations in hundredths of a second: give multiples of 10 ms (and at least 20 ms,
+    below which browsers slow the frame down to 100 ms).
+    """
     from PIL import Image
 
     images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True)
+    durations = [int(durations_ms)] * len(images) if np.ndim(durations_ms) == 0 else [int(d) for d in durations_ms]
+    if len(durations) != len(images):
+        raise ValueError(f"durations_ms must have one entry per frame ({len(images)}), got {len(durations)}")
+    images[0].save(path, save_all=True, append_images=images[1:], duration=durations, loop=0, optimize=False)
+
+
+def frame_times(horizon: int, dt: float, frame_ms: float = 40.0) -> tuple[np.ndarray, np.ndarray]:
+    """Real-time playback of a rollout of T steps of dt seconds.
+
+    Returns the time steps shown, k [F] (every s-th step, s the multiple of dt nearest frame_ms),
+    and their durations [F] in ms: frame f is on screen from t_f = k_f dt to t_{f+1} (t_F = T dt),
+    rounded on the GIF's 10 ms clock by cumulative rounding, so the durations sum to T dt
+    (to the nearest 10 ms) instead of accumulating each frame's rounding error.
+    """
+    every = max(1, round(frame_ms / (1e3 * dt)))
+    steps = np.arange(0, horizon, every)
+    edges = np.append(steps * dt, horizon * dt)
+    ticks = np.round(100.0 * edges).astype(int)  # centiseconds
+    return steps, 10 * np.diff(ticks)
+
+
+def chain_frames(x: np.ndarray, dt: float, pole_lengths: Sequence[float], cart: bool = True,
+                 title: str = "", hold_s: float = 1.0, size: tuple[int, int] = (480, 300),
+                 frame_ms: float = 40.0) -> tuple[list[np.ndarray], list[int]]:
+    """Frames and durations (ms) of a cart (or a fixed pivot) with a chain of poles, in real time.
+
+    x [T+1, dx] = [cart position, absolute pole angles (0 upright, + towards +x), velocities] (without a cart:
+    [angles, velocities]). The camera is fixed: the whole trajectory stays in view, the rail carries tick
+    marks in metres, and every frame shows its time stamp. The moving frames last T dt in total
+    (:func:`frame_times`); then the final state is held for ``hold_s`` seconds (0: no hold), stamped "end".
+    """
+    x = np.asarray(x, dtype=np.float64)
+    poles = len(pole_lengths)
+    reach = float(sum(pole_lengths))
+    T = x.shape[0] - 1
+    cart_x = x[:, 0] if cart else np.zeros(T + 1)
+    angles = x[:, 1: 1 + poles] if cart else x[:, :poles]
+    low, high = float(cart_x.min()) - reach - 0.15, float(cart_x.max()) + reach + 0.15
+    width, height = size
+    fig = plt.figure(figsize=(width / 100, height / 100), dpi=100)
+    ax = fig.add_axes((0.04, 0.16, 0.92, 0.74))
+    ax.set_xlim(low, high)
+    ax.set_ylim(-1.15 * reach, 1.15 * reach)
+    ax.set_aspect("equal", adjustable="box")
+    for side in ("left", "right", "top"):
+        ax.spines[side].set_visible(False)
+    ax.spines["bottom"].set_position(("data", 0.0))
+    ax.set_yticks([])
+    span = high - low
+    step = 0.25 if span <= 3 else (0.5 if span <= 6 else 1.0)
+    ax.set_xticks(np.arange(np.ceil(low / step) * step, high, step))
+    ax.tick_params(axis="x", labelsize=7, direction="inout", length=6)
+    ax.set_xlabel("rail position [m]" if cart else "[m]", fontsize=7)
+    ax.set_title(title, fontsize=9)
+    body = ax.add_patch(plt.Rectangle((0, 0), 0.16, 0.08, color="0.25", zorder=3))
+    chain, = ax.plot([], [], "-o", color="C0", linewidth=3, markersize=4, zorder=4)
+    stamp = ax.text(0.01, 0.98, "", transform=ax.transAxes, va="top", fontsize=8, family="monospace")
+
+    def draw(k: int, label: str) -> np.ndarray:
+        px, py = [cart_x[k]], [0.0]
+        for i, length in enumerate(pole_lengths):
+            px.append(px[-1] + length * np.sin(angles[k, i]))
+            py.append(py[-1] + length * np.cos(angles[k, i]))
+        chain.set_data(px, py)
+        body.set_xy((cart_x[k] - 0.08, -0.04))
+        body.set_visible(cart)
+        stamp.set_text(label)
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[:, :, :3].copy()
+
+    steps, durations = frame_times(T, dt, frame_ms)
+    frames = [draw(int(k), f"t = {k * dt:5.2f} s") for k in steps]
+    durations = [int(d) for d in durations]
+    if hold_s > 0:
+        frames.append(draw(T, f"t = {T * dt:5.2f} s  end"))
+        durations.append(int(10 * round(100 * hold_s)))
+    plt.close(fig)
+    return frames, durations
 
 
 def moment_ellipses(samples: np.ndarray, truth, fits: dict, show: Sequence[str]):

@@ -83,8 +83,11 @@ class LinearGaussianPolicy:
         return self.K, self.k, self.cov
 
     def __call__(self, t: int, x: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        """The action at time t for x [dx] or a batch [N, dx]: the mean, or a sample when rng is given."""
-        x = np.asarray(x, dtype=np.float64)
+        """The action at time t for x [dx] or a batch [N, dx]: the mean, or a sample when rng is given.
+
+        Raises ValueError for t outside 0..T-1 or x of another state dimension.
+        """
+        x = _checked_call(t, x, self.horizon, self.dim_x)
         u = x @ self.K[t].T + self.k[t]
         if rng is not None:
             u = u + rng.standard_normal(u.shape) @ np.linalg.cholesky(self.cov[t]).T
@@ -160,8 +163,11 @@ class ExpertPolicy:
         return p * K, p * k + (1.0 - p) * mu_u, cov
 
     def __call__(self, t: int, x: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        """The mixture's mean action at time t for x [dx] or [N, dx], or a sample from the mixture with rng."""
-        x = np.asarray(x, dtype=np.float64)
+        """The mixture's mean action at time t for x [dx] or [N, dx], or a sample from the mixture with rng.
+
+        Raises ValueError for t outside 0..T-1 or x of another state dimension.
+        """
+        x = _checked_call(t, x, self.horizon, self.dim_x)
         p = np.atleast_1d(self.weight(t, x))[:, None]
         closed = self.closed_loop(t, x, rng)
         opened = self.open_loop(t, x, rng)
@@ -171,3 +177,14 @@ class ExpertPolicy:
             pick = rng.random(p.shape) < p
             u = np.where(pick, np.atleast_2d(closed), np.atleast_2d(opened))
         return u if x.ndim == 2 else u[0]
+
+
+def _checked_call(t, x, horizon: int, dim_x: int) -> np.ndarray:
+    """x as float64 after checking a policy call: t an integer in 0..T-1 (a negative t would silently index
+    from the end), x of shape [dx] or [N, dx]."""
+    if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or not 0 <= t < horizon:
+        raise ValueError(f"t must be an integer time step in 0..{horizon - 1}, got {t!r}")
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim not in (1, 2) or x.shape[-1] != dim_x:
+        raise ValueError(f"x must have shape [{dim_x}] or [N, {dim_x}], got shape {list(x.shape)}")
+    return x
