@@ -1,119 +1,266 @@
-"""The ``i2c-fg`` command.
+"""The ``i2c-fg`` command (also ``python -m i2c_fg``).
 
-    i2c-fg solve TASK [--inference NAME] [--iterations N] [--horizon T] [--controller MODE] [--out DIR] [--seed S]
-                      [--quiet]
+    i2c-fg solve TASK [--inference NAME] [--iterations N] [--refine N] [--tol TOL] [--max-time S]
+                      [--horizon T] [--controller MODE] [--seed S] [--out DIR [--force]] [--quiet]
     i2c-fg tasks
-    i2c-fg study inference [--quick] [--out DIR]
+    i2c-fg study inference [--quick] [--out DIR [--force]]
+    i2c-fg --version
 
-``solve`` runs EM on a registered task with per-iteration progress (iteration,
-expected cost, alpha, time), rolls the posterior feedback policy out from the mean
-initial state on the task's PyBullet plant (or its model, for tasks without one),
-prints a summary (final state, planned and simulated cost, success) and, with
-``--out``, writes: ``trajectory.png`` (smoothed states and actions with 2-sigma
-bands, and the rollout), ``history.png`` (cost and alpha per iteration),
-``gains.png`` (the feedback gains), ``rollout.gif`` (the PyBullet rollout,
-rendered headless), ``result.npz`` (the arrays) and ``summary.json``. For linear
-tasks the summary compares with exact LQR. Bad arguments exit with status 2 and a
-one-line message, before any work; outputs are written to a temporary directory
-and moved into DIR only when complete.
+``solve`` prints its plan (the EM phases and their controllers), runs EM on a
+registered task with per-iteration progress, rolls the posterior feedback policy
+out from the mean initial state without noise on the task's PyBullet plant (or its
+model, for tasks without one), and prints a summary (final state, planned and
+simulated cost, success; the gap to exact LQR on linear tasks).
+
+Output directories are written as a whole: every file goes into a fresh hidden
+directory beside DIR, which replaces DIR only when complete. A non-empty DIR is
+refused unless ``--force`` (then it is replaced, old files and all); whether files
+can be created there is probed before any work. Exit status: 0 done, 1 the
+solve or the writing failed (one line on stderr; if writing fails after the solve
+the result is kept in a stated temporary directory), 2 a bad argument (one line,
+before any work), 130 interrupted (one line; nothing is left half-written).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
 import json
+import math
 import os
+import secrets
 import shutil
+import signal
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from . import __version__
 from . import tasks as task_registry
-from .em import CONTROLLERS, I2C
+from .em import CONTROLLERS, DEFAULTS, I2C
+from .gaussian import NumericalError
+from .inference import MonteCarlo
 from .inference import names as backend_names
 from .lqr import task_lqr
+from .rollout import rollout
+
+#: Interrupted by the user (SIGINT): the shell's 128 + 2.
+EXIT_INTERRUPTED = 130
+SOLVE_OUTPUTS = "trajectory.png, history.png, gains.png, rollout.gif (tasks with a plant), result.npz, summary.json"
 
 
 class UsageError(Exception):
     """A bad command-line argument (reported in one line, exit status 2)."""
 
 
+class OutputError(Exception):
+    """Writing the outputs failed after the work was done (one line, exit status 1)."""
+
+
+# ---- output directories: probed up front, staged, replaced as a whole -------------------------------------------
+
+class OutputDir:
+    """The target of ``--out``: checked before any work, then filled through a staging directory.
+
+    The staging directory is created in the target's nearest existing ancestor (so the
+    final rename stays on one file system) and renamed onto the target when every
+    file is written; the swap runs with SIGINT blocked, so an interrupt lands before
+    it (nothing changed) or after it (everything written).
+    """
+
+    def __init__(self, raw: str, force: bool) -> None:
+        if raw.strip() == "":
+            raise UsageError("--out must name a directory, got an empty string")
+        self.target = Path(raw).expanduser().absolute()
+        self.shown = raw
+        cwd = Path.cwd().resolve()
+        resolved = self.target.resolve()
+        if resolved == cwd or resolved in cwd.parents:
+            raise UsageError(f"--out {raw} is the current directory or one of its parents; name a new directory")
+        if self.target.exists() and not self.target.is_dir():
+            raise UsageError(f"--out {raw} exists and is not a directory")
+        if self.target.is_dir() and any(self.target.iterdir()) and not force:
+            raise UsageError(f"--out {raw} is not empty; use --force to replace it as a whole")
+        self.ancestor = self.target.parent
+        while not self.ancestor.exists():
+            self.ancestor = self.ancestor.parent
+        if not self.ancestor.is_dir():
+            raise UsageError(f"--out {raw} cannot be created: {self.ancestor} is not a directory")
+        probe = self._fresh(".i2c-fg-probe-")
+        try:
+            probe.mkdir()
+            (probe / "probe").write_bytes(b"")
+            (probe / "probe").unlink()
+            probe.rmdir()
+        except OSError as error:
+            shutil.rmtree(probe, ignore_errors=True)
+            raise UsageError(f"--out {raw} is not writable: cannot create files in {self.ancestor} "
+                             f"({error.strerror or error})") from None
+
+    def _fresh(self, prefix: str) -> Path:
+        return self.ancestor / f"{prefix}{self.target.name}-{secrets.token_hex(4)}"
+
+    def stage(self) -> Path:
+        """A new empty staging directory (mode from the umask, like any new directory)."""
+        staging = self._fresh(".i2c-fg-staging-")
+        staging.mkdir()
+        return staging
+
+    def commit(self, staging: Path) -> list[str]:
+        """Replace the target by ``staging``; return the names written."""
+        names = sorted(p.name for p in staging.iterdir())
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            self.target.parent.mkdir(parents=True, exist_ok=True)
+            if self.target.exists():
+                old = self._fresh(".i2c-fg-replaced-")
+                os.rename(self.target, old)
+                try:
+                    os.rename(staging, self.target)
+                except OSError:
+                    os.rename(old, self.target)
+                    raise
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.rename(staging, self.target)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        return names
+
+    def write(self, fill, keep=None) -> list[str]:
+        """Stage, ``fill(staging)``, commit. On failure the staging directory is removed; an OSError
+        becomes an OutputError that says where ``keep(directory)`` (if given) saved the essentials."""
+        staging = None
+        try:
+            staging = self.stage()
+            fill(staging)
+            names = self.commit(staging)
+            staging = None
+            return names
+        except OSError as error:
+            reason = f"could not write --out {self.shown} ({error.strerror or error})"
+            raise OutputError(f"{reason}; {_keep(keep)}") from None
+        finally:
+            if staging is not None:
+                shutil.rmtree(staging, ignore_errors=True)
+
+
+def _keep(keep) -> str:
+    """Save the essentials through ``keep(directory)`` in a new temporary directory; say where."""
+    if keep is None:
+        return "nothing was written"
+    try:
+        kept = Path(tempfile.mkdtemp(prefix="i2c-fg-result-"))
+        keep(kept)
+    except OSError as error:
+        return f"the result could not be kept either ({error.strerror or error})"
+    return f"the result ({', '.join(sorted(p.name for p in kept.iterdir()))}) is kept in {kept}"
+
+
+# ---- arguments ----------------------------------------------------------------------------------------------------
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="i2c-fg", description="Stochastic optimal control as approximate "
                                      "Bayesian input inference (i2c) on a GTSAM factor graph.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     solve = sub.add_parser(
         "solve", help="solve a registered task with EM and report the result",
-        description="Run EM on a registered task (per-iteration progress: iteration, expected cost, alpha, "
-                    "time), roll the feedback policy out from the mean initial state on the task's PyBullet "
-                    "plant (or its model), and print the final state, planned and simulated cost and success. "
-                    "With --out DIR also write trajectory.png (2-sigma bands and the rollout), history.png "
-                    "(cost and alpha per iteration), gains.png, rollout.gif (PyBullet tasks), result.npz and "
-                    "summary.json; files appear only when all are written.")
+        description="Print the plan (EM phases), run EM on a registered task (per-iteration progress: "
+                    "iteration, expected cost, alpha, log-likelihood, time), roll the feedback policy out "
+                    "without noise from the mean initial state on the task's PyBullet plant (or its model), and "
+                    f"print the final state, planned and simulated cost and success. With --out DIR also write "
+                    f"{SOLVE_OUTPUTS}; DIR appears only when every file is written.")
     solve.add_argument("task", help="task name (see 'i2c-fg tasks')")
-    solve.add_argument("--inference", default=None, help=f"inference backend: {', '.join(backend_names())} "
-                       "(default: the task's recommendation)")
-    solve.add_argument("--iterations", type=int, default=None, help="EM iterations (default: the task's)")
+    solve.add_argument("--inference", default=None,
+                       help=f"inference backend: {', '.join(backend_names())} (default: the task's "
+                            "recommendation). 'unscented' takes its defaults (alpha 1, beta 0, kappa 0), which "
+                            "give the same points and weights as cubature plus a zero-weight centre: the same "
+                            "rule; use the Python API (i2c_fg.Unscented(alpha, beta, kappa)) for another")
+    solve.add_argument("--iterations", type=int, default=None, help="EM iterations of the first phase "
+                       "(default: the task's)")
+    solve.add_argument("--refine", type=int, default=None, help="refining iterations after EM: feedback "
+                       "controller, alpha held fixed (default: the task's, 0 for most)")
+    solve.add_argument("--tol", type=float, default=None, help="stop the first phase early when the expected "
+                       "cost changes by less than this relative amount (default: run every iteration)")
+    solve.add_argument("--max-time", type=float, default=None, help="wall-time budget of the solve in seconds "
+                       "(default: none)")
     solve.add_argument("--horizon", type=int, default=None, help="time steps (default: the task's)")
     solve.add_argument("--controller", default=None, choices=sorted(CONTROLLERS),
                        help="control prior update between iterations (default: the task's)")
-    solve.add_argument("--out", type=Path, default=None, help="directory for plots, arrays and summary.json")
-    solve.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
+    solve.add_argument("--seed", type=int, default=0, help="seed (>= 0) of every random draw: the task's random "
+                       "initial action mean (pendulum, cart-poles) and the Monte Carlo backend's samples; the "
+                       "linear task with a deterministic backend draws nothing (default 0)")
+    solve.add_argument("--out", default=None, help="directory for plots, arrays and summary.json "
+                       "(new or empty, or replaced with --force)")
+    solve.add_argument("--force", action="store_true", help="replace a non-empty --out directory as a whole")
     solve.add_argument("--quiet", action="store_true", help="no per-iteration progress lines")
-    sub.add_parser("tasks", help="list the registered tasks")
-    study = sub.add_parser("study", help="run a reproducible study (figures, CSV and Markdown tables)")
+    sub.add_parser("tasks", help="list the registered tasks, one line each",
+                   description="List the registered tasks: name, one line of description, dimensions, "
+                               "horizon, time step and where rollouts run.")
+    study = sub.add_parser(
+        "study", help="run a reproducible study (figures, CSV and Markdown tables)",
+        description="Run a reproducible study. inference: the inference backends (linearisation, cubature, "
+                    "unscented, Gauss-Hermite, Monte Carlo) compared by moment accuracy on the paper's 2-D "
+                    "example, by propagation through the double cart-pole dynamics, and in control (planned and "
+                    "PyBullet costs, time per iteration); writes PNG figures, CSV tables and summary.md. The full "
+                    "study takes a long time; --quick runs a small version.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     study.add_argument("name", choices=["inference"], help="inference: Gauss-Hermite against cubature and the rest")
     study.add_argument("--quick", action="store_true", help="a small version (minutes less; used by the tests)")
-    study.add_argument("--out", type=Path, default=Path("out/inference_study"), help="output directory")
+    study.add_argument("--out", default="out/inference_study", help="output directory (new or empty, or "
+                       "replaced with --force)")
+    study.add_argument("--force", action="store_true", help="replace a non-empty --out directory as a whole")
     return parser
 
 
-def _check_out(out: Path | None) -> None:
-    """--out must be a directory we can write, or creatable under the nearest existing ancestor."""
-    if out is None:
-        return
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} exists and is not a directory")
-    ancestor = out.absolute()
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
-        raise UsageError(f"--out {out} is not writable ({ancestor} is not a writable directory)")
-
-
-def solve(args) -> dict:
+def _check_solve_arguments(args) -> None:
     if args.task not in task_registry.names():
         raise UsageError(f"unknown task {args.task!r}; available: {', '.join(task_registry.names())}")
-    if args.iterations is not None and args.iterations < 1:
-        raise UsageError(f"--iterations must be >= 1, got {args.iterations}")
-    if args.horizon is not None and args.horizon < 1:
-        raise UsageError(f"--horizon must be >= 1, got {args.horizon}")
+    for name, value, minimum in (("--iterations", args.iterations, 1), ("--refine", args.refine, 0),
+                                 ("--horizon", args.horizon, 1), ("--seed", args.seed, 0)):
+        if value is not None and value < minimum:
+            raise UsageError(f"{name} must be >= {minimum}, got {value}")
+    for name, value in (("--tol", args.tol), ("--max-time", args.max_time)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{name} must be a finite number > 0, got {value}")
     if args.inference is not None and args.inference not in backend_names():
         raise UsageError(f"--inference must be one of {', '.join(backend_names())}, got {args.inference!r}")
-    _check_out(args.out)
 
-    options = {"seed": args.seed} if "seed" in task_registry.parameters(args.task) else {}
+
+# ---- solve --------------------------------------------------------------------------------------------------------
+
+def solve(args) -> dict:
+    _check_solve_arguments(args)
+    out = None if args.out is None else OutputDir(args.out, args.force)
+
+    make_args = {"seed": args.seed} if "seed" in task_registry.parameters(args.task) else {}
     if args.horizon is not None:
-        options["horizon"] = args.horizon
-    task = task_registry.make(args.task, **options)
-    solver = I2C(task, inference=args.inference, controller=args.controller)
-    result = solver.fit(iterations=args.iterations, progress=not args.quiet)
-    post = result.posterior
-    on_plant = task.params is not None
-    x, u, frames = _rollout(task, result.policy, render=args.out is not None)
-    summary = {
-        "task": task.name,
-        "iterations": int(result.history.iterations),
-        "alpha": float(result.alpha),
-        "planned_expected_cost": post.total_cost,
-        "rollout_on": "pybullet" if on_plant else "model",
-        "rollout_cost": float(task.trajectory_cost(x, u).sum()),
-        "final_state": x[-1].tolist(),
-        "success": None if task.success is None else bool(task.success(x[-1])),
-        "time_per_iteration_s": float(np.median(result.history.time)),
-    }
+        make_args["horizon"] = args.horizon
+    task = task_registry.make(args.task, **make_args)
+    inference = args.inference if args.inference is not None else task.settings.get("inference")
+    if inference == "monte_carlo":  # the only backend with random draws: --seed seeds its samples
+        inference = MonteCarlo(seed=args.seed)
+    elif args.inference is None:
+        inference = None  # the task's recommendation, resolved by I2C
+    solver = I2C(task, inference=inference, controller=args.controller)
+    iterations = args.iterations if args.iterations is not None else task.settings.get("iterations", 50)
+    refine = args.refine if args.refine is not None else task.settings.get("refine", 0)
+    print(_plan(task, solver, iterations, refine, args.tol, args.max_time), flush=True)
+    fit_args = {"iterations": iterations, "refine": refine, "tol": args.tol, "progress": not args.quiet}
+    if args.max_time is not None:
+        fit_args["max_time"] = args.max_time
+    try:
+        result = solver.fit(**fit_args)
+    except NumericalError as error:
+        raise OutputError(f"the solve failed: {error}") from None
+
+    x, u = _rollout(task, result.policy)
+    phases = _phases(result.history, refine)
+    summary = _summary(task, solver, result, x, u, args, make_args, iterations, refine, phases)
     lqr = None
     try:
         lqr = task_lqr(task)
@@ -125,44 +272,108 @@ def solve(args) -> dict:
         summary["relative_cost_gap_to_lqr"] = (summary["rollout_cost"] - summary["lqr_cost"]) / summary["lqr_cost"]
         summary["max_gain_gap_to_lqr"] = float(np.abs(result.policy.K - lqr.K).max())
     _print_summary(summary)
-    if args.out is not None:
-        _write(args.out, task, result, x, u, frames, lqr, summary)
+    if out is not None:
+        arrays = _arrays(result, x, u)
+
+        def keep(directory: Path) -> None:
+            np.savez(directory / "result.npz", **arrays)
+            (directory / "summary.json").write_text(json.dumps(summary, indent=2))
+
+        names = out.write(lambda staging: _write(staging, task, result, x, u, lqr, phases, keep), keep)
+        print(f"  wrote {', '.join(names)} to {out.shown}")
     return summary
 
 
-def _rollout(task, policy, render: bool, frames_wanted: int = 40):
-    """Noiseless closed-loop rollout of the mean policy from the mean x_0: on the PyBullet plant
-    when the task has one (with rendered frames), else on the model."""
-    x = np.empty((task.horizon + 1, task.dim_x))
-    u = np.empty((task.horizon, task.dim_u))
-    x[0] = task.x0.mean
-    frames = []
+def _plan(task, solver, iterations: int, refine: int, tol: float | None, max_time: float | None) -> str:
+    """The phases fit will run, in one line."""
+    update = type(solver.alpha_update).__name__
+    plan = (f"{task.name}: {iterations} EM iteration{'s' * (iterations != 1)} ({solver.controller} controller, "
+            f"{update} from {solver.alpha:.4g}, {type(solver.backend).__name__})")
+    plan += (f", then {refine} refining iteration{'s' * (refine != 1)} (feedback controller, alpha fixed)"
+             if refine else ", no refining iterations")
+    if tol is not None:
+        plan += f"; EM stops early at a relative cost change below {tol:g}"
+    if max_time is not None:
+        plan += f"; time budget {max_time:g} s"
+    return plan
+
+
+def _phases(history, refine: int) -> dict:
+    """Iterations and wall time per phase. fit runs the refining phase after the first one stops,
+    so the last min(refine, N) iterations are the refinement."""
+    done = min(refine, history.iterations)
+    split = history.iterations - done
+    return {"em": {"iterations": split, "wall_time_s": float(history.time[:split].sum())},
+            "refine": {"iterations": done, "wall_time_s": float(history.time[split:].sum())}}
+
+
+def _rollout(task, policy) -> tuple[np.ndarray, np.ndarray]:
+    """The noiseless closed-loop rollout of the mean policy from the mean x_0: on the PyBullet plant
+    when the task has one, else on the model."""
     if task.params is None:
-        for t in range(task.horizon):
-            u[t] = policy(t, x[t])
-            x[t + 1] = task.dynamics(x[t][None], u[t][None], t)[0]
-        return x, u, frames
+        return rollout(task, policy, task.x0.mean)
     plant = task.make_plant()
-    every = max(1, task.horizon // frames_wanted)
     try:
-        plant.reset(x[0])
-        for t in range(task.horizon):
-            if render and t % every == 0:
-                frames.append(plant.render(320, 240))
-            u[t] = policy(t, x[t])
-            x[t + 1] = plant.step(u[t])
-        if render:
-            frames.append(plant.render(320, 240))
+        return rollout(task, policy, task.x0.mean, plant=plant)
     finally:
         plant.close()
-    return x, u, frames
+
+
+def _json(value):
+    """A JSON-ready copy: arrays as lists, numpy scalars as numbers, other objects by their repr."""
+    if isinstance(value, dict):
+        return {str(k): _json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.integer, np.floating, np.bool_)):
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return repr(value)
+
+
+def _summary(task, solver, result, x, u, args, make_args, iterations, refine, phases) -> dict:
+    post = result.posterior
+    plant = task.params
+    stochastic = task.settings.get("stochastic", DEFAULTS["stochastic"])
+    return {
+        "task": task.name,
+        "version": __version__,
+        "seed": args.seed,
+        "backend": repr(solver.backend),
+        "settings": {"iterations": iterations, "refine": refine, "tol": args.tol, "max_time_s": args.max_time,
+                     "controller": solver.controller, "alpha_update": repr(solver.alpha_update),
+                     "initial_alpha": solver.alpha, "stochastic": bool(stochastic),
+                     "control_prior_mean_0": _json(solver.prior.k[0]),
+                     "control_prior_cov_0": _json(solver.prior.cov[0])},
+        "task_parameters": {"make_arguments": _json(make_args), "horizon": task.horizon, "dt": task.dt,
+                            "dim_x": task.dim_x, "dim_u": task.dim_u,
+                            "action_limits": None if task.action_limits is None else _json(task.action_limits),
+                            "x0_mean": _json(task.x0.mean),
+                            "plant": None if plant is None else _json(dataclasses.asdict(plant))},
+        "phases": phases,
+        "iterations": int(result.history.iterations),
+        "alpha": float(result.alpha),
+        "planned_expected_cost": post.total_cost,
+        "rollout_on": "pybullet" if plant is not None else "model",
+        "rollout_cost": float(task.trajectory_cost(x, u).sum()),
+        "final_state": x[-1].tolist(),
+        "success": None if task.success is None else bool(task.success(x[-1])),
+        "time_per_iteration_s": float(np.median(result.history.time)),
+    }
 
 
 def _print_summary(summary: dict) -> None:
-    print(f"task {summary['task']}: {summary['iterations']} EM iterations, "
-          f"{1e3 * summary['time_per_iteration_s']:.2f} ms per iteration, final alpha {summary['alpha']:.4g}")
+    phases = summary["phases"]
+    refine = phases["refine"]["iterations"]
+    print(f"task {summary['task']}: {phases['em']['iterations']} EM iterations"
+          + (f" + {refine} refining" if refine else "")
+          + f", {1e3 * summary['time_per_iteration_s']:.2f} ms per iteration, final alpha {summary['alpha']:.4g}")
+    where = "the PyBullet plant" if summary["rollout_on"] == "pybullet" else "the model"
     print(f"  planned expected cost {summary['planned_expected_cost']:.6g}, "
-          f"rollout cost on the {summary['rollout_on']} {summary['rollout_cost']:.6g}")
+          f"noise-free rollout cost on {where} {summary['rollout_cost']:.6g}")
     print(f"  final state {np.array2string(np.array(summary['final_state']), precision=4)}"
           + ("" if summary["success"] is None else f"  success: {summary['success']}"))
     if "lqr_cost" in summary:
@@ -170,56 +381,96 @@ def _print_summary(summary: dict) -> None:
               f"max |K - K_lqr| {summary['max_gain_gap_to_lqr']:.3e}")
 
 
-def _write(out: Path, task, result, x, u, frames, lqr, summary) -> None:
-    """Write every output into a temporary directory, then move the files into ``out``."""
-    from . import plotting
+def _arrays(result, x, u) -> dict:
+    post, hist = result.posterior, result.history
+    return dict(mean=post.mean, cov=post.cov, terminal_mean=post.terminal.mean, terminal_cov=post.terminal.cov,
+                expected_cost=post.expected_cost, K=result.policy.K, k=result.policy.k,
+                policy_cov=result.policy.cov, rollout_x=x, rollout_u=u, alpha=hist.alpha, cost=hist.cost,
+                log_likelihood=hist.log_likelihood, time=hist.time)
 
-    out.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=out) as tmp:
-        tmp = Path(tmp)
-        reference, label = (lqr.rollout(task.x0.mean), "LQR") if lqr is not None else ((x, u), "rollout")
-        if task.params is not None:
-            label = "PyBullet rollout"
-        plotting.save(plotting.trajectory(result.posterior, dt=task.dt, state_names=task.state_names,
-                                          action_names=task.action_names, reference=reference,
-                                          reference_label=label),
-                      tmp / "trajectory.png")
-        plotting.save(plotting.history(result.history), tmp / "history.png")
-        plotting.save(plotting.gains(result.policy, None if lqr is None else lqr.K, dt=task.dt), tmp / "gains.png")
-        if frames:
-            plotting.gif(frames, tmp / "rollout.gif", fps=max(1, round(len(frames) / (task.horizon * task.dt))))
-        post = result.posterior
-        np.savez(tmp / "result.npz", mean=post.mean, cov=post.cov, terminal_mean=post.terminal.mean,
-                 terminal_cov=post.terminal.cov, expected_cost=post.expected_cost, K=result.policy.K,
-                 k=result.policy.k, policy_cov=result.policy.cov, rollout_x=x, rollout_u=u,
-                 alpha=result.history.alpha, cost=result.history.cost,
-                 log_likelihood=result.history.log_likelihood, time=result.history.time)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
-        for item in tmp.iterdir():
-            shutil.move(str(item), out / item.name)
-    print(f"  wrote {', '.join(sorted(p.name for p in out.iterdir()))} to {out}")
+
+def _force_note(task) -> str | None:
+    """What a cart's force command means in newtons."""
+    plant = task.params
+    if plant is None:
+        return None
+    gear = "" if plant.gear == 1 else f"{plant.gear:g} "
+    return (f"u is the force command: the cart is pushed with {gear}clip(u, -{plant.force_limit:g}, "
+            f"{plant.force_limit:g}) N")
+
+
+def _write(staging: Path, task, result, x, u, lqr, phases, keep) -> None:
+    """Every output of ``solve`` into the staging directory."""
+    from . import plotting  # matplotlib only when files are written
+
+    on_plant = task.params is not None
+    reference, label = ((x, u), "PyBullet rollout") if on_plant else (
+        (lqr.rollout(task.x0.mean), "exact LQR") if lqr is not None else ((x, u), "model rollout"))
+    plotting.save(plotting.trajectory(result.posterior, dt=task.dt, state_names=task.state_names,
+                                      action_names=task.action_names, reference=reference, reference_label=label,
+                                      title=f"{task.name}: smoothed states and actions ({plotting.BAND} bands) "
+                                            f"and the {label}", note=_force_note(task)),
+                  staging / "trajectory.png")
+    refine_from = phases["em"]["iterations"] if phases["refine"]["iterations"] else None
+    plotting.save(plotting.history(result.history, refine_from=refine_from, title=f"{task.name}: EM history"),
+                  staging / "history.png")
+    plotting.save(plotting.gains(result.policy, None if lqr is None else lqr.K, reference_label="exact LQR",
+                                 dt=task.dt, state_names=task.state_names, action_names=task.action_names),
+                  staging / "gains.png")
+    if on_plant:
+        frames, durations = plotting.chain_frames(x, task.dt, task.params.pole_lengths,
+                                                  title=f"{task.name}, PyBullet rollout (real time)")
+        plotting.gif(frames, staging / "rollout.gif", durations)
+    keep(staging)
+
+
+# ---- tasks and study ------------------------------------------------------------------------------------------------
+
+def _description(name: str) -> str:
+    """The first line of the task module's docstring."""
+    try:
+        doc = importlib.import_module(f"{task_registry.__name__}.{name}").__doc__ or ""
+    except ImportError:
+        return ""
+    return doc.strip().splitlines()[0].rstrip(".") if doc.strip() else ""
+
+
+def list_tasks() -> None:
+    for name in task_registry.names():
+        task = task_registry.make(name)
+        where = "PyBullet plant" if task.params is not None else "model"
+        step = "discrete time" if task.dt == 1.0 else f"dt={task.dt:g} s"  # Task: dt = 1.0 for discrete time
+        print(f"{name:16s} {_description(name)}; dx={task.dim_x} du={task.dim_u} T={task.horizon} {step}, "
+              f"rollouts on the {where}")
+
+
+def study(args) -> None:
+    out = OutputDir(args.out, args.force)
+    from .studies import inference as inference_study  # the study's modules only when it runs
+
+    names = out.write(lambda staging: inference_study.run(staging, quick=args.quick))
+    print(f"wrote {', '.join(names)} to {out.shown}")
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "tasks":
-            for name in task_registry.names():
-                task = task_registry.make(name)
-                print(f"{name:16s} dx={task.dim_x} du={task.dim_u} T={task.horizon}")
-            return 0
-        if args.command == "study":
-            _check_out(args.out)
-            from .studies import inference as inference_study
-
-            inference_study.run(args.out, quick=args.quick)
-            print(f"wrote {', '.join(sorted(p.name for p in args.out.iterdir()))} to {args.out}")
-            return 0
-        solve(args)
+            list_tasks()
+        elif args.command == "study":
+            study(args)
+        else:
+            solve(args)
         return 0
     except UsageError as error:
         print(f"i2c-fg: error: {error}", file=sys.stderr)
         return 2
+    except OutputError as error:
+        print(f"i2c-fg: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("i2c-fg: interrupted; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

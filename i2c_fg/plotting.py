@@ -10,6 +10,7 @@ from collections.abc import Sequence
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import MaxNLocator
 
 BAND = "\u00b12\u03c3"  # the label of every uncertainty band: mean +- 2 standard deviations
 
@@ -76,6 +77,7 @@ def history(hist, refine_from: int | None = None, title: str | None = None):
             ax.axvspan(refine_from + 0.5, hist.iterations + 0.5, color="0.85", zorder=0,
                        label="refine (feedback, alpha fixed)")
             ax.legend(fontsize=7, loc="best")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("EM iteration")
         ax.set_title(label, fontsize=9)
     fig.suptitle(title or "EM history", fontsize=10)
