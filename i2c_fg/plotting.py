@@ -155,10 +155,13 @@ def frame_times(horizon: int, dt: float, frame_ms: float = 40.0) -> tuple[np.nda
     Returns the time steps shown, k [F] (every s-th step, s the multiple of dt nearest frame_ms),
     and their durations [F] in ms: frame f is on screen from t_f = k_f dt to t_{f+1} (t_F = T dt),
     rounded on the GIF's 10 ms clock by cumulative rounding, so the durations sum to T dt
-    (to the nearest 10 ms) instead of accumulating each frame's rounding error.
+    (to the nearest 10 ms) instead of accumulating each frame's rounding error; a last interval
+    shorter than 20 ms is merged into the frame before.
     """
     every = max(1, round(frame_ms / (1e3 * dt)))
     steps = np.arange(0, horizon, every)
+    if steps.size > 1 and 1e3 * (horizon - steps[-1]) * dt < 20.0:
+        steps = steps[:-1]  # a last sliver below 20 ms (which browsers stretch to 100 ms) joins the frame before
     edges = np.append(steps * dt, horizon * dt)
     ticks = np.round(100.0 * edges).astype(int)  # centiseconds
     return steps, 10 * np.diff(ticks)
