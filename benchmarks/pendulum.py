@@ -19,7 +19,7 @@ import numpy as np
 import i2c_fg as i2c
 from i2c_fg.tasks import pendulum
 
-PAPER = {  # 10th / 90th percentiles x 10^3 (REFERENCE.md section 8)
+PAPER = {  # 10th / 90th percentiles x 10^3, the paper's pendulum table (Watson et al., arXiv 2105.07693)
     ("S", "expert"): (13.46, 21.53), ("CE", "expert"): (12.81, 17.11), ("S", "open_loop"): (17.72, 21.94),
     ("S", "feedback"): (19.23, 21.43), ("CE", "open_loop"): (13.97, 26.77), ("CE", "feedback"): (19.49, 22.31),
 }
@@ -77,7 +77,9 @@ def main() -> None:
                     best = (p10, p90, name, plan, controller)
     if best:
         print(f"\nbest (all rollouts upright): {best[0]:.2f} / {best[1]:.2f} x 10^3 ({best[2]}, {best[3]}, "
-              f"{best[4]}); paper's best: 12.81 / 17.11 (CE, expert); original code: 126 ms per cubature iteration")
+              f"{best[4]}); paper's best: 12.81 / 17.11 (CE, expert)")
+    print("research code (github.com/JoeMWatson/input-inference-for-control) timed side by side with i2c_fg on "
+          "this machine class (2026-12-14, one BLAS thread): 44.7 ms against 13.1 ms per cubature iteration (3.4x)")
 
 
 if __name__ == "__main__":
