@@ -4,7 +4,7 @@
     result = i2c.I2C(i2c.tasks.make("linear")).fit()
 """
 
-from . import inference, tasks
+from . import baselines, inference, tasks
 from .em import (
                  ALPHA_MAX,
                  I2C,
@@ -23,12 +23,12 @@ from .graph import ControlGraph, Linearization
 from .inference import Cubature, GaussHermite, Linearize, MonteCarlo, Unscented
 from .lqr import LQRSolution, solve_lqr, task_lqr
 from .policy import ExpertPolicy, LinearGaussianPolicy
-from .problem import FunctionDynamics, LinearDynamics, QuadraticCost, Settings, Task
+from .problem import FunctionDynamics, LinearDynamics, MeasurementModel, QuadraticCost, Settings, Task
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "ALPHA_MAX", "LinearGaussian", "Settings",
+    "ALPHA_MAX", "LinearGaussian", "MeasurementModel", "Settings", "baselines",
     "CalibratedAlpha", "closed_form_alpha", "ClosedFormAlpha", "ControlGraph", "Cubature", "estep", "evaluate",
     "Evaluation", "ExpertPolicy", "FixedAlpha", "FunctionDynamics", "GaussHermite", "Gaussian", "History", "I2C",
     "I2CResult", "inference", "LinearDynamics", "LinearGaussianPolicy", "Linearization", "Linearize", "LQRSolution",

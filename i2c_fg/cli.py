@@ -40,11 +40,12 @@ import numpy as np
 
 from . import __version__
 from . import tasks as task_registry
-from .em import CONTROLLERS, DEFAULTS, I2C
+from .em import CONTROLLERS, I2C
 from .gaussian import NumericalError
 from .inference import MonteCarlo
 from .inference import names as backend_names
 from .lqr import task_lqr
+from .plant import make_plant
 from .rollout import rollout
 
 #: Interrupted by the user (SIGINT): the shell's 128 + 2.
@@ -241,14 +242,14 @@ def solve(args) -> dict:
     if args.horizon is not None:
         make_args["horizon"] = args.horizon
     task = task_registry.make(args.task, **make_args)
-    inference = args.inference if args.inference is not None else task.settings.get("inference")
+    inference = args.inference if args.inference is not None else task.settings.inference
     if inference == "monte_carlo":  # the only backend with random draws: --seed seeds its samples
         inference = MonteCarlo(seed=args.seed)
     elif args.inference is None:
         inference = None  # the task's recommendation, resolved by I2C
     solver = I2C(task, inference=inference, controller=args.controller)
-    iterations = args.iterations if args.iterations is not None else task.settings.get("iterations", 50)
-    refine = args.refine if args.refine is not None else task.settings.get("refine", 0)
+    iterations = args.iterations if args.iterations is not None else task.settings.iterations
+    refine = args.refine if args.refine is not None else task.settings.refine
     print(_plan(task, solver, iterations, refine, args.tol, args.max_time), flush=True)
     fit_args = {"iterations": iterations, "refine": refine, "tol": args.tol, "progress": not args.quiet}
     if args.max_time is not None:
@@ -312,7 +313,7 @@ def _rollout(task, policy) -> tuple[np.ndarray, np.ndarray]:
     when the task has one, else on the model."""
     if task.params is None:
         return rollout(task, policy, task.x0.mean)
-    plant = task.make_plant()
+    plant = make_plant(task)
     try:
         return rollout(task, policy, task.x0.mean, plant=plant)
     finally:
@@ -337,7 +338,7 @@ def _json(value):
 def _summary(task, solver, result, x, u, args, make_args, iterations, refine, phases) -> dict:
     post = result.posterior
     plant = task.params
-    stochastic = task.settings.get("stochastic", DEFAULTS["stochastic"])
+    stochastic = solver.stochastic
     return {
         "task": task.name,
         "version": __version__,

@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import _checks
+from .plant import make_plant
 from .rollout import check_policy, rollout
 
 
@@ -98,7 +99,7 @@ def evaluate(task, policy: Callable, rollouts: int = 100, seed: int = 0, noise: 
     if plant == "model":
         x, u = rollout(task, policy, x0, eta if noise else None, actions_rng=actions_rng)
     else:
-        sim = task.make_plant()
+        sim = make_plant(task)
         try:
             x, u = rollout(task, policy, x0, eta if noise else None, plant=sim, actions_rng=actions_rng)
         finally:

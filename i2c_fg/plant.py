@@ -17,15 +17,31 @@ driven by the generalised forces of the thrusts and the exact damping torque.
 
 from __future__ import annotations
 
+import importlib
 import os
 import tempfile
 from typing import Protocol
 
 import numpy as np
-import pybullet
 
 from .tasks.poles import PoleChainParams
 from .tasks.quadcopter import QuadcopterParams
+
+
+def _quiet_import(name: str):
+    """Import a module whose C extension prints a banner to stderr at load (pybullet prints its build
+    time), with file descriptor 2 pointed at /dev/null meanwhile, so command-line errors stay one line."""
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            return importlib.import_module(name)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+pybullet = _quiet_import("pybullet")
 
 
 def _load(urdf: str) -> tuple[int, int]:

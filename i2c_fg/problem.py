@@ -283,6 +283,36 @@ class QuadraticCost:
 
 
 @dataclass(frozen=True)
+class MeasurementModel:
+    """A sensor y_t = g(x_t) + zeta_t, zeta_t ~ N(0, noise_cov), for state estimation.
+
+    g: batched g(x [N, dx]) -> [N, dim_y]; dim_y; noise_cov: [dim_y, dim_y] symmetric positive definite;
+    jacobian: optional batched dg/dx (x [N, dx]) -> [N, dim_y, dx].
+    """
+
+    g: Callable[[Array], Array]
+    dim_y: int
+    noise_cov: Array
+    jacobian: Callable[[Array], Array] | None = None
+
+    def __post_init__(self) -> None:
+        if not callable(self.g):
+            raise ValueError(f"g must be callable g(x [N, dx]) -> [N, dim_y], got {type(self.g).__name__}")
+        if self.jacobian is not None and not callable(self.jacobian):
+            raise ValueError(f"jacobian must be callable or None, got {type(self.jacobian).__name__}")
+        dy = _checks.positive_int("dim_y", self.dim_y)
+        noise = _checks.as_float_array("noise_cov", self.noise_cov)
+        if noise.shape != (dy, dy):
+            raise ValueError(f"noise_cov must have shape [{dy}, {dy}], got shape {list(noise.shape)}")
+        _checks.symmetric_psd("noise_cov", noise, definite=True)
+        object.__setattr__(self, "dim_y", dy)
+        object.__setattr__(self, "noise_cov", _freeze(noise))
+
+    def __call__(self, x: Array) -> Array:
+        return self.g(x)
+
+
+@dataclass(frozen=True)
 class Task:
     """A finite-horizon stochastic optimal control problem.
 
@@ -293,7 +323,8 @@ class Task:
     action_limits: (low [du], high [du]) that the dynamics saturate the applied
     action to (the cost sees the commanded action), or None; dt: the time step in
     seconds (for plots; 1.0 for discrete-time tasks); params: the physical parameter
-    object of a simulated system (it builds the plant, see :meth:`make_plant`).
+    object of a simulated system (``i2c_fg.plant.make_plant(task)`` builds its plant from it);
+    measurement: the sensor model of a partially observed task (:class:`MeasurementModel`), or None.
     """
 
     dynamics: LinearDynamics | FunctionDynamics
@@ -308,6 +339,7 @@ class Task:
     success: Callable[[Array], bool] | None = field(default=None, compare=False)
     state_names: tuple[str, ...] | None = field(default=None, compare=False)
     action_names: tuple[str, ...] | None = field(default=None, compare=False)
+    measurement: MeasurementModel | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.settings, Settings):
@@ -331,6 +363,11 @@ class Task:
         for owner, implied in (("dynamics", self.dynamics.horizon), ("cost", self.cost.horizon)):
             if implied is not None and implied != T:
                 raise ValueError(f"the {owner}' time-varying arrays have {implied} steps, expected horizon={T}")
+        if self.measurement is not None:
+            if not isinstance(self.measurement, MeasurementModel):
+                raise ValueError(f"measurement must be an i2c_fg.MeasurementModel, got "
+                                 f"{type(self.measurement).__name__}")
+            _probe("measurement g", self.measurement(self.x0.mean[None, :]), (1, self.measurement.dim_y))
         probe_x, probe_u = self.x0.mean[None, :], np.zeros((1, du))
         _probe("dynamics f", self.dynamics(probe_x, probe_u, 0), (1, dx))
         dz = self.cost.dim_z
@@ -342,14 +379,6 @@ class Task:
             if self.cost.terminal_h is None and dzT != dx:
                 raise ValueError(f"terminal_target must have dimension dx = {dx} when terminal_h is None, got {dzT}")
             _probe("cost terminal_h", self.cost.terminal_features(probe_x), (1, dzT))
-
-    def make_plant(self):
-        """A fresh PyBullet plant of this task's system (tasks with a parameter object only)."""
-        if self.params is None:
-            raise ValueError(f"task {self.name!r} has no simulated plant (no parameter object)")
-        from .plant import PyBulletPlant
-
-        return PyBulletPlant(self.params)
 
     def saturate(self, u: Array) -> Array:
         """The applied action: u [N, du] clipped to ``action_limits`` (unchanged without limits)."""

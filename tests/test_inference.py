@@ -63,7 +63,7 @@ def _double_factorial_moment(k: int) -> float:
     return 0.0 if k % 2 else float(prod(range(k - 1, 0, -2)))
 
 
-@pytest.mark.parametrize("p", [1, 2, 3, 4])
+@pytest.mark.parametrize("p", [2, 3, 4])
 def test_gauss_hermite_is_exact_up_to_degree_2p_minus_1_per_coordinate(p):
     m, P = _belief(2, seed=p)
     L = np.linalg.cholesky(P)
@@ -158,7 +158,7 @@ def test_linearize_finite_differences_equal_the_analytic_jacobian():
         return np.array([[np.cos(x0) * x1, np.sin(x0)], [0.0, 0.3 * np.exp(0.3 * x1)]])
 
     fd = i2c.Linearize().moments(g, m, P)
-    exact = i2c.Linearize(jacobian=jac).moments(g, m, P)
+    exact = i2c.Linearize().moments(g, m, P, jac)
     for a, b in zip(fd, exact):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)  # central differences, h ~ 1e-5
     J = jac(m[None])
@@ -249,3 +249,9 @@ def test_singular_belief_uses_an_exact_square_root():
         _, cov, cross = backend.moments(lambda x: x @ A.T, np.zeros(3), P)
         np.testing.assert_allclose(cov, A @ P @ A.T, atol=1e-12)
         np.testing.assert_allclose(cross, P @ A.T, atol=1e-12)
+
+
+def test_gauss_hermite_degree_one_is_rejected():
+    """One node per coordinate is the point m alone: zero covariance, a silently wrong E-step under noise."""
+    with pytest.raises(ValueError, match="GaussHermite degree must be an integer >= 2, got 1"):
+        i2c.GaussHermite(degree=1)

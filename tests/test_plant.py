@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import i2c_fg as i2c
-from i2c_fg.plant import PyBulletPlant
+from i2c_fg.plant import PyBulletPlant, make_plant
 from i2c_fg.tasks import cartpole, double_cartpole
 
 #: Featherstone in PyBullet and our closed form differ by round-off only.
@@ -106,7 +106,7 @@ def test_reset_based_plant_evaluation_is_order_independent():
 
 
 def test_plant_renders_headless():
-    plant = i2c.tasks.make("cartpole").make_plant()
+    plant = make_plant(i2c.tasks.make("cartpole"))
     plant.reset(np.array([0.0, 0.3, 0.0, 0.0]))
     image = plant.render(160, 120)
     plant.close()

@@ -173,7 +173,7 @@ def test_noise_levels():
     np.testing.assert_array_equal(low, 1e-6 * np.eye(8))
     np.testing.assert_array_equal(np.diag(high), [1e-6, 1e-6, 5e-5, 5e-5, 1, 1, 1, 1])
     task = i2c.tasks.make("quadcopter", noise="high")
-    np.testing.assert_array_equal(task.settings["measurement_noise"], high)
+    np.testing.assert_array_equal(task.measurement.noise_cov, high)
     np.testing.assert_array_equal(task.dynamics.noise(3)[2], np.diag([1e-6] * 3 + [1e-4] * 3))
 
 
@@ -203,7 +203,7 @@ def test_task_targets_weights_and_start():
     np.testing.assert_array_equal(task.x0.cov, 1e-5 * np.eye(6))
     assert task.dt == 0.1 and task.dim_x == 6 and task.dim_u == 2 and task.horizon == 100
     np.testing.assert_array_equal(task.action_limits[1], [30, 30])
-    prior = task.settings["control_prior"]
+    prior = task.settings.control_prior
     np.testing.assert_allclose(prior.k, P.hover_thrust)
     np.testing.assert_allclose(prior.cov, 0.01 * np.eye(2)[None].repeat(100, 0))
     # a shorter task is the first MPC window: terminal target ref[T]

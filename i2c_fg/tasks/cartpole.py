@@ -28,7 +28,7 @@ Example::
     import i2c_fg as i2c
     task = i2c.tasks.make("cartpole")
     result = i2c.I2C(task, inference="cubature").fit()
-    plant = task.make_plant()          # PyBullet, headless
+    plant = i2c.plant.make_plant(task)   # PyBullet, headless
 """
 
 from __future__ import annotations

@@ -99,7 +99,7 @@ import numpy as np
 from .. import _checks
 from ..gaussian import Gaussian
 from ..policy import LinearGaussianPolicy
-from ..problem import FunctionDynamics, QuadraticCost, Task
+from ..problem import FunctionDynamics, MeasurementModel, QuadraticCost, Settings, Task
 
 Array = np.ndarray
 
@@ -419,21 +419,13 @@ def make(horizon: int = 100, noise: str = "low", params: QuadcopterParams = PARA
     weight = np.zeros((8, 8))
     weight[:6, :6], weight[6:, 6:] = Q, R
     cost = QuadraticCost(stage, weight, terminal_target=terminal, terminal_weight=Q_TERMINAL)
-    settings = {
-        "inference": INFERENCE,
-        "alpha": ALPHA,
-        "alpha_update": "closed_form",
-        "controller": "expert",
-        "iterations": 600,
-        "control_prior": control_prior(horizon, params),
-        "measurement": partial(measurement, params=params),
-        "measurement_jacobian": partial(measurement_jacobian, params=params),
-        "measurement_noise": MEASUREMENT_NOISE[noise],
-        "mpc": MPC,
-    }
+    settings = Settings(inference=INFERENCE, alpha=ALPHA, alpha_update="closed_form", controller="expert",
+                        iterations=600, control_prior=control_prior(horizon, params))
+    sensor = MeasurementModel(partial(measurement, params=params), 8, MEASUREMENT_NOISE[noise],
+                              jacobian=partial(measurement_jacobian, params=params))
     low, high = params.thrust_limits
     return Task(dynamics, cost, Gaussian(X0, X0_COV * np.eye(6)), horizon, name="quadcopter", settings=settings,
                 action_limits=(np.full(2, low), np.full(2, high)), dt=params.dt, params=params,
                 success=partial(_terminal_success, target=terminal),
                 state_names=("p_x [m]", "p_y [m]", "psi [rad]", "v_x [m/s]", "v_y [m/s]", "omega [rad/s]"),
-                action_names=("left thrust [N]", "right thrust [N]"))
+                action_names=("left thrust [N]", "right thrust [N]"), measurement=sensor)
