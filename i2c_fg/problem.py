@@ -242,6 +242,9 @@ class QuadraticCost:
             _checks.symmetric_psd("terminal_weight", WT, definite=False)
             object.__setattr__(self, "terminal_target", _freeze(zT))
             object.__setattr__(self, "terminal_weight", _freeze(WT))
+        if not np.any(weight) and (self.terminal_weight is None or not np.any(self.terminal_weight)):
+            raise ValueError("the cost is zero everywhere: weight (and terminal_weight) are all zero; a step "
+                             "with a zero weight is a step without cost, but some step must have one")
 
     @property
     def dim_z(self) -> int:

@@ -282,17 +282,6 @@ def monte_carlo_moments(g, m: np.ndarray, P: np.ndarray, samples: int, seed: int
     return mean, dy.T @ dy / (samples - 1), dx.T @ dy / (samples - 1)
 
 
-# --- tolerances shared by the tests (the lead moves them to conftest.py) ---------------------
-
-#: Two computations of the same closed form in float64, differing only in the order of operations.
-ROUND_OFF = 1e-12
-#: Figures measured once and quoted to 4 significant digits (measured / quoted - 1 < 5e-4).
-QUOTED = 1e-3
-#: Two different backward recursions (Riccati against the homogeneous information form) over a
-#: horizon of tens of steps: gains and values meet to 2e-15 relative on the random problems.
-RECURSION = 1e-10
-
-
 # --- the unscented transform from the textbook formulas ----------------------------------------
 
 def unscented_textbook(g, m: np.ndarray, P: np.ndarray, alpha: float, beta: float,

@@ -12,10 +12,9 @@ import i2c_fg as i2c
 from i2c_fg.inference import resolve, statistical_linearization
 from i2c_fg.inference.unscented import unscented_rule
 
+from conftest import QUOTED, ROUND_OFF  # noqa: E402
 from reference import (
     PAPER_EXAMPLE_ERRORS,
-    QUOTED,
-    ROUND_OFF,
     monte_carlo_moments,
     paper_example_belief,
     paper_example_exact,

@@ -29,9 +29,9 @@ from gtsam.symbol_shorthand import U, X
 from scipy.stats import multivariate_normal
 
 import i2c_fg as i2c
+from i2c_fg.estep import estep
 from i2c_fg.graph import ControlGraph
 from i2c_fg.nonlinear_graph import nonlinear_factor_graph
-from i2c_fg.estep import estep
 from i2c_fg.tasks import pendulum
 
 #: Differences of the error against the density: only round-off of sums of ~1e4-sized terms.

@@ -17,7 +17,8 @@ from nbclient import NotebookClient
 
 import i2c_fg as i2c
 
-from reference import PAPER_EXAMPLE_ERRORS, QUOTED, ROUND_OFF, paper_example_belief, paper_example_exact
+from conftest import QUOTED, ROUND_OFF  # noqa: E402
+from reference import PAPER_EXAMPLE_ERRORS, paper_example_belief, paper_example_exact
 
 DIRECTORY = Path(__file__).resolve().parents[1] / "notebooks"
 MARK = "__notebook_numbers__"

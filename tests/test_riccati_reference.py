@@ -17,8 +17,8 @@ from numpy.polynomial.hermite_e import hermegauss
 
 import i2c_fg as i2c
 
+from conftest import RECURSION  # noqa: E402
 from reference import (
-    RECURSION,
     gaussian_log_expectation,
     random_problem,
     random_spd,

@@ -13,10 +13,9 @@ import i2c_fg as i2c
 from i2c_fg.cli import main
 from i2c_fg.studies import inference
 
+from conftest import QUOTED, ROUND_OFF  # noqa: E402
 from reference import (
     PAPER_EXAMPLE_ERRORS,
-    QUOTED,
-    ROUND_OFF,
     paper_example_belief,
     paper_example_exact,
     paper_example_function,
