@@ -40,6 +40,8 @@ import numpy as np
 
 from . import __version__
 from . import tasks as task_registry
+from .baselines import METHODS as BASELINES
+from .baselines import solve as solve_baseline
 from .em import CONTROLLERS, I2C
 from .gaussian import NumericalError
 from .inference import MonteCarlo
@@ -176,6 +178,10 @@ def _parser() -> argparse.ArgumentParser:
                     f"print the final state, planned and simulated cost and success. With --out DIR also write "
                     f"{SOLVE_OUTPUTS}; DIR appears only when every file is written.")
     solve.add_argument("task", help="task name (see 'i2c-fg tasks')")
+    solve.add_argument("--method", default="i2c",
+                       help="i2c (default) or a baseline on the same task: " + ", ".join(sorted(BASELINES))
+                            + " (iLQR/box-DDP, maximum-entropy iLQG, multiple shooting with IPOPT + LQR, "
+                              "cross-entropy method)")
     solve.add_argument("--inference", default=None,
                        help=f"inference backend: {', '.join(backend_names())} (default: the task's "
                             "recommendation). 'unscented' takes its defaults (alpha 1, beta 0, kappa 0), which "
@@ -202,6 +208,8 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("tasks", help="list the registered tasks, one line each",
                    description="List the registered tasks: name, one line of description, dimensions, "
                                "horizon, time step and where rollouts run.")
+    for name, (_, text) in DELEGATED.items():
+        sub.add_parser(name, help=text, add_help=False)
     study = sub.add_parser(
         "study", help="run a reproducible study (figures, CSV and Markdown tables)",
         description="Run a reproducible study. inference: the inference backends (linearisation, cubature, "
@@ -228,6 +236,10 @@ def _check_solve_arguments(args) -> None:
     for name, value in (("--tol", args.tol), ("--max-time", args.max_time)):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise UsageError(f"{name} must be a finite number > 0, got {value}")
+    if args.method != "i2c" and args.method not in BASELINES:
+        raise UsageError(f"--method must be i2c or one of {', '.join(sorted(BASELINES))}, got {args.method!r}")
+    if args.method != "i2c" and (args.inference, args.controller, args.refine, args.tol) != (None,) * 4:
+        raise UsageError(f"--inference, --controller, --refine and --tol are options of i2c, not of {args.method}")
     if args.inference is not None and args.inference not in backend_names():
         raise UsageError(f"--inference must be one of {', '.join(backend_names())}, got {args.inference!r}")
 
@@ -242,6 +254,8 @@ def solve(args) -> dict:
     if args.horizon is not None:
         make_args["horizon"] = args.horizon
     task = task_registry.make(args.task, **make_args)
+    if args.method != "i2c":
+        return _solve_baseline(args, task, make_args, out)
     inference = args.inference if args.inference is not None else task.settings.inference
     if inference == "monte_carlo":  # the only backend with random draws: --seed seeds its samples
         inference = MonteCarlo(seed=args.seed)
@@ -283,6 +297,78 @@ def solve(args) -> dict:
         names = out.write(lambda staging: _write(staging, task, result, x, u, lqr, phases, keep), keep)
         print(f"  wrote {', '.join(names)} to {out.shown}")
     return summary
+
+
+def _solve_baseline(args, task, make_args: dict, out) -> dict:
+    """``solve --method NAME``: a baseline on the same task, with the same rollout, summary and files."""
+    options = {"seed": args.seed, "progress": not args.quiet}
+    if args.iterations is not None:
+        options["iterations"] = args.iterations
+    print(f"{task.name}: {args.method}" + (f", {args.iterations} iterations" if args.iterations else "")
+          + ", then a noise-free rollout of its controller", flush=True)
+    try:
+        result = solve_baseline(args.method, task, **options)
+    except (NumericalError, np.linalg.LinAlgError) as error:
+        raise OutputError(f"the solve failed: {error}") from None
+    x, u = _rollout(task, result.policy)
+    hist = result.history
+    plant = task.params
+    summary = {
+        "task": task.name, "method": args.method, "version": __version__, "seed": args.seed,
+        "settings": {"iterations": args.iterations},
+        "task_parameters": {"make_arguments": _json(make_args), "horizon": task.horizon, "dt": task.dt,
+                            "dim_x": task.dim_x, "dim_u": task.dim_u},
+        "iterations": int(result.iterations), "converged": bool(result.converged),
+        "planned_cost": float(result.cost),
+        "rollout_on": "pybullet" if plant is not None else "model",
+        "rollout_cost": float(task.trajectory_cost(x, u).sum()),
+        "final_state": x[-1].tolist(),
+        "success": None if task.success is None else bool(task.success(x[-1])),
+        "wall_time_s": float(hist.time[-1]) if hist.time.size else 0.0,
+    }
+    where = "the PyBullet plant" if plant is not None else "the model"
+    print(f"task {task.name}: {args.method}, {summary['iterations']} iterations in {summary['wall_time_s']:.3g} s, "
+          f"planned cost {summary['planned_cost']:.6g}, noise-free rollout cost on {where} "
+          f"{summary['rollout_cost']:.6g}" + ("" if summary["success"] is None else f", success: {summary['success']}"))
+    if out is not None:
+        arrays = dict(states=result.states, actions=result.actions, K=result.policy.K, k=result.policy.k,
+                      policy_cov=result.policy.cov, rollout_x=x, rollout_u=u, cost=hist.cost, time=hist.time)
+
+        def keep(directory: Path) -> None:
+            np.savez(directory / "result.npz", **arrays)
+            (directory / "summary.json").write_text(json.dumps(summary, indent=2))
+
+        def fill(staging: Path) -> None:
+            from . import plotting  # matplotlib only when files are written
+
+            label = "PyBullet rollout" if plant is not None else "model rollout"
+            plotting.save(plotting.rollout(x, u, dt=task.dt, state_names=task.state_names,
+                                           action_names=task.action_names, label=label,
+                                           title=f"{task.name}: {args.method}, noise-free {label}",
+                                           note=_force_note(task)), staging / "trajectory.png")
+            plotting.save(plotting.curves(np.arange(1, hist.cost.shape[0] + 1), {"cost": hist.cost}, "iteration",
+                                          "cost", logy=True, title=f"{task.name}: {args.method} cost per iteration"),
+                          staging / "history.png")
+            if np.any(result.policy.K):
+                plotting.save(plotting.gains(result.policy, None, dt=task.dt, state_names=task.state_names,
+                                             action_names=task.action_names), staging / "gains.png")
+            _write_gif(staging, task, x)
+            keep(staging)
+
+        names = out.write(fill, keep)
+        print(f"  wrote {', '.join(names)} to {out.shown}")
+    return summary
+
+
+def _write_gif(staging: Path, task, x: np.ndarray) -> None:
+    """The rollout as a GIF for the pole chains (the tasks with a drawing)."""
+    from . import plotting
+
+    lengths = getattr(task.params, "pole_lengths", None)  # only pole chains are drawn
+    if lengths is not None:
+        frames, durations = plotting.chain_frames(x, task.dt, lengths, title=f"{task.name}, PyBullet rollout "
+                                                                          "(real time)")
+        plotting.gif(frames, staging / "rollout.gif", durations)
 
 
 def _plan(task, solver, iterations: int, refine: int, tol: float | None, max_time: float | None) -> str:
@@ -393,7 +479,7 @@ def _arrays(result, x, u) -> dict:
 def _force_note(task) -> str | None:
     """What a cart's force command means in newtons."""
     plant = task.params
-    if plant is None:
+    if plant is None or not hasattr(plant, "gear"):  # only the cart-pole chains have a force command
         return None
     gear = "" if plant.gear == 1 else f"{plant.gear:g} "
     return (f"u is the force command: the cart is pushed with {gear}clip(u, -{plant.force_limit:g}, "
@@ -418,10 +504,7 @@ def _write(staging: Path, task, result, x, u, lqr, phases, keep) -> None:
     plotting.save(plotting.gains(result.policy, None if lqr is None else lqr.K, reference_label="exact LQR",
                                  dt=task.dt, state_names=task.state_names, action_names=task.action_names),
                   staging / "gains.png")
-    if on_plant:
-        frames, durations = plotting.chain_frames(x, task.dt, task.params.pole_lengths,
-                                                  title=f"{task.name}, PyBullet rollout (real time)")
-        plotting.gif(frames, staging / "rollout.gif", durations)
+    _write_gif(staging, task, x)
     keep(staging)
 
 
@@ -453,7 +536,18 @@ def study(args) -> None:
     print(f"wrote {', '.join(names)} to {out.shown}")
 
 
+#: Commands implemented in their own modules (each has main(argv) -> int), listed in --help.
+DELEGATED = {"sweep": ("i2c_fg.sweep", "run a sweep of seeded cells on dask.distributed ('i2c-fg sweep --help')")}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in DELEGATED:
+        try:
+            return importlib.import_module(DELEGATED[argv[0]][0]).main(argv[1:])
+        except KeyboardInterrupt:
+            print("i2c-fg: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
     args = _parser().parse_args(argv)
     try:
         if args.command == "tasks":

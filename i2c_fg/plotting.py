@@ -50,6 +50,27 @@ def trajectory(posterior, dt: float = 1.0, state_names: Sequence[str] | None = N
     return fig
 
 
+def rollout(x: np.ndarray, u: np.ndarray, dt: float = 1.0, state_names: Sequence[str] | None = None,
+            action_names: Sequence[str] | None = None, label: str = "rollout", title: str | None = None,
+            note: str | None = None):
+    """States x [T+1, dx] and actions u [T, du] of one trajectory, one panel each."""
+    dx, du = x.shape[1], u.shape[1]
+    state_names = state_names or [f"x{i}" for i in range(dx)]
+    action_names = action_names or [f"u{i}" for i in range(du)]
+    fig, axes = plt.subplots(dx + du, 1, figsize=(7, 1.8 * (dx + du) + 0.8), sharex=True, squeeze=False)
+    for row in range(dx + du):
+        values = x[:, row] if row < dx else u[:, row - dx]
+        axes[row, 0].plot(dt * np.arange(values.shape[0]), values, color="C0", label=label)
+        axes[row, 0].set_ylabel(state_names[row] if row < dx else action_names[row - dx])
+    axes[0, 0].legend(loc="best", fontsize=8)
+    axes[-1, 0].set_xlabel("time step" if dt == 1.0 else "time [s]")
+    fig.suptitle(title or "states and actions", fontsize=10)
+    if note:
+        fig.text(0.01, 0.005, note, fontsize=8, va="bottom")
+    fig.tight_layout(rect=(0, 0.03 if note else 0, 1, 1))
+    return fig
+
+
 def _readable(ax, values: np.ndarray) -> None:
     """Log scale only when the positive series spans more than a decade; otherwise a linear axis whose
     ticks carry an offset, so a nearly constant series reads as its variation, not as one repeated label."""

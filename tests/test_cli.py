@@ -329,3 +329,27 @@ def test_tasks_lists_the_registry_with_one_line_each():
     lines = proc.stdout.strip().splitlines()
     assert proc.returncode == 0 and [line.split()[0] for line in lines] == i2c.tasks.names()
     assert "Pendulum swing-up" in proc.stdout and "rollouts on the PyBullet plant" in proc.stdout
+
+
+def test_solve_with_a_baseline_method_writes_the_same_outputs(tmp_path):
+    """--method ilqr on the linear task: Gauss-Newton steps on a linear-quadratic problem go straight to LQR
+    (the default Levenberg-Marquardt damping leaves 3e-6 relative after 3 iterations; never below LQR)."""
+    out = tmp_path / "ilqr"
+    proc = cli("solve", "linear", "--method", "ilqr", "--iterations", "3", "--quiet", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    task = i2c.tasks.make("linear")
+    x, u = i2c.task_lqr(task).rollout(task.x0.mean)
+    assert summary["method"] == "ilqr"
+    lqr_cost = float(task.trajectory_cost(x, u).sum())
+    assert lqr_cost * (1 - 1e-12) <= summary["rollout_cost"] <= lqr_cost * (1 + 1e-5)
+    assert {p.name for p in out.iterdir()} == {"gains.png", "history.png", "result.npz", "summary.json",
+                                               "trajectory.png"}
+
+
+def test_unknown_method_and_unknown_sweep_are_one_line_errors(tmp_path):
+    one_line_error(cli("solve", "linear", "--method", "newton"), 2,
+                   "--method must be i2c or one of cem, ilqr, me_ilqg, sqp, got 'newton'")
+    one_line_error(cli("solve", "linear", "--method", "ilqr", "--controller", "feedback"), 2,
+                   "--inference, --controller, --refine and --tol are options of i2c, not of ilqr")
+    one_line_error(cli("sweep", "no-such-sweep", "--out", str(tmp_path / "s")), 2, "unknown sweep 'no-such-sweep'")
