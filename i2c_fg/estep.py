@@ -48,7 +48,7 @@ from typing import NamedTuple
 
 import numpy as np
 from gtsam.symbol_shorthand import U, X
-from scipy.linalg import lapack, solve_triangular
+from scipy.linalg import lapack
 
 from .gaussian import (
     Gaussian,
@@ -251,7 +251,7 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
     log_lik = float("nan")
     if condition:
         log_lik = sum(-0.5 * (float(w @ w) + 2.0 * float(np.log(np.diag(L)).sum()) + v.shape[0] * _LOG_2PI)
-                      for v, L in innovations for w in (solve_triangular(L, v, lower=True),))
+                      for v, L in innovations for w in (np.linalg.solve(L, v),))
         log_lik += sum(f.log_normalizer(alpha) for f in graph.costs)
     lin = Linearization()
     for i, family in enumerate(graph.factors):
@@ -326,7 +326,10 @@ def _whitened_rows(lin: LinearGaussian, target: np.ndarray, cov: np.ndarray, t: 
     L, info = lapack.dpotrf(cov, lower=1, clean=1)
     if info != 0:
         raise _not_pd(f"{what} factor covariance", cov, t)
-    return solve_triangular(L, lin.H, lower=True), solve_triangular(L, target - lin.b, lower=True)
+    # numpy's solve, not scipy's solve_triangular: per call on tiny matrices the latter costs ~30 us on one
+    # BLAS thread and milliseconds with several (measured); LU of a triangular matrix is as accurate
+    W = np.linalg.solve(L, np.column_stack([lin.H, target - lin.b]))
+    return W[:, :-1], W[:, -1]
 
 
 def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
@@ -378,11 +381,11 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
         Rww, Rwu, Rwx, dw = Rt[:dx, :dx], Rt[:dx, dx:d], Rt[:dx, d:d + dx], Rt[:dx, -1]
         Ruu, Rux, du_ = Rt[dx:d, dx:d], Rt[dx:d, d:d + dx], Rt[dx:d, -1]
         # the posterior controller p(u_t | x_t)
-        Ruu_inv = solve_triangular(Ruu, np.eye(du), lower=False)
+        Ruu_inv = np.linalg.solve(Ruu, np.eye(du))
         K[t], k[t] = -Ruu_inv @ Rux, Ruu_inv @ du_
         Spi[t] = Ruu_inv @ Ruu_inv.T
         # x_{t+1} | tau_t: F tau + c + L_q w with w | tau from the first block row
-        LqRi = Lq @ solve_triangular(Rww, eye_x, lower=False)
+        LqRi = Lq @ np.linalg.solve(Rww, eye_x)
         G[t, :, :dx] = F[:, :dx] - LqRi @ Rwx
         G[t, :, dx:] = F[:, dx:] - LqRi @ Rwu
         g[t] = c + LqRi @ dw
@@ -393,7 +396,7 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
     W0, w0 = _whitened_rows(LinearGaussian(eye_x, np.zeros(dx), prior.cov), prior.mean, prior.cov, 0,
                             "initial state")
     R0 = np.linalg.qr(np.vstack([np.hstack([W0, w0[:, None]]), np.hstack([R, dvec[:, None]])]), mode="r")
-    R0_inv = solve_triangular(R0[:dx, :dx], eye_x, lower=False)
+    R0_inv = np.linalg.solve(R0[:dx, :dx], eye_x)
     s, S = R0_inv @ R0[:dx, -1], R0_inv @ R0_inv.T
     mean, cov = np.empty((T, d)), np.empty((T, d, d))
     for t in range(T):
@@ -455,7 +458,7 @@ def gtsam_marginals(graph: ControlGraph, lin: Linearization) -> Smoothed:
         R, S = cond.R(), cond.S()
         model = cond.get_model()
         sigmas = np.ones(R.shape[0]) if model is None else np.asarray(model.sigmas())
-        Rinv = solve_triangular(R, np.eye(R.shape[0]), lower=False)
+        Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
         gains, col = {}, 0
         for key in keys[1:]:
             gains[key] = -Rinv @ S[:, col: col + dims[key]]

@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
-import i2c_fg as i2c
-from i2c_fg.graph import ControlGraph
+import os
+
+# One BLAS thread: the library's matrices are tiny, and threaded BLAS calls on a shared 2-core machine cost
+# milliseconds each in thread hand-offs (measured). Set before numpy is imported by the library.
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+import i2c_fg as i2c  # noqa: E402
+from i2c_fg.graph import ControlGraph  # noqa: E402
 
 from reference import LinearProblem  # noqa: E402
 
