@@ -19,6 +19,12 @@ conditional N(K_t x + k_t, Sigma_pi,t), "expert" the mixture of the two weighted
 p_CL = exp(-d/2), d the Mahalanobis distance of the forward belief's mean to the
 posterior state marginal (moment-matched at that mean, see ExpertPolicy), and
 "prior" keeps the user's prior (EM on alpha alone).
+
+Covariance control (a task with a ``terminal_distribution``): before E-step i the graph's terminal
+distribution is tempered to p*(x_T) p_fwd(x_T)^beta_i by a schedule (:mod:`i2c_fg.covariance`; default
+beta = 0 on affine tasks, where the E-step is exact, and the harmonic beta_i = 1 / i otherwise), and the
+history records beta_i and the KL of the returned policy's closed-loop terminal law to the target
+(exact on affine tasks, moment-matched by the inference backend otherwise).
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import gtsam
 import numpy as np
 
 from . import _checks
+from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_kl
 from .estep import SMOOTHERS, Posterior, estep, prior_marginals
 from .gaussian import Gaussian, NumericalError
 from .graph import ControlGraph, Linearization
@@ -181,12 +188,16 @@ CONTROLLERS: dict[str, Callable[[Posterior, object], object]] = {
 
 class History(NamedTuple):
     """One entry per EM iteration: the alpha its E-step used, the expected cost
-    under its posterior, log p(z* | alpha) and the wall time of the iteration (s)."""
+    under its posterior, log p(z* | alpha) and the wall time of the iteration (s); for covariance
+    control also the beta its terminal distribution used and terminal_kl, KL(closed-loop x_T || target)
+    of its posterior controller (NaN without a terminal distribution; None when built without them)."""
 
     alpha: np.ndarray
     cost: np.ndarray
     log_likelihood: np.ndarray
     time: np.ndarray
+    beta: np.ndarray | None = None
+    terminal_kl: np.ndarray | None = None
 
     @property
     def iterations(self) -> int:
@@ -224,13 +235,15 @@ class I2C:
     "calibrated" or a strategy object; control_prior: an open-loop Gaussian N(mu_u, Sigma_u) or a
     LinearGaussianPolicy; controller: "open_loop", "feedback", "expert" or "prior"; smoother:
     "information" (default), "rts" or "gtsam"; stochastic: plan with the model's process noise (True) or
-    certainty-equivalent (False).
+    certainty-equivalent (False); beta: the annealing schedule of a terminal distribution (a
+    :class:`~i2c_fg.covariance.BetaSchedule`, e.g. ``HarmonicBeta()``; default: :func:`default_beta`).
     """
 
     def __init__(self, task: Task, inference: str | object | None = None, alpha: float | None = None,
                  alpha_update: str | AlphaUpdate | None = None,
                  control_prior: Gaussian | LinearGaussianPolicy | None = None, controller: str | None = None,
-                 smoother: str = "information", stochastic: bool | None = None) -> None:
+                 smoother: str = "information", stochastic: bool | None = None,
+                 beta: BetaSchedule | None = None) -> None:
         if not isinstance(task, Task):
             raise ValueError(f"task must be an i2c_fg.Task (e.g. i2c_fg.tasks.make('linear')), "
                              f"got {type(task).__name__}")
@@ -264,6 +277,12 @@ class I2C:
         if not isinstance(stochastic, bool):
             raise ValueError(f"stochastic must be True or False, got {stochastic!r}")
         self.stochastic = stochastic
+        if beta is None:
+            beta = default_beta(task)
+        elif not callable(beta):
+            raise ValueError(f"beta must be a schedule beta(iteration) -> float (e.g. "
+                             f"i2c_fg.covariance.HarmonicBeta()), got {type(beta).__name__}")
+        self.beta = beta
         self.prior = _initial_prior(task, control_prior)
         self.graph = ControlGraph.from_task(task, self.prior, self.alpha, stochastic=stochastic)
 
@@ -298,7 +317,8 @@ class I2C:
             alpha = self.alpha_update.start(self.alpha, graph.with_prior(prior, self.alpha), self.backend)
         except (NumericalError, np.linalg.LinAlgError) as error:
             raise _located(error, 0, None) from error
-        records: list[tuple[float, float, float, float]] = []
+        records: list[tuple[float, float, float, float, float, float]] = []
+        covariance = self.task.terminal_distribution is not None
         result = best = None
         total = iterations + refine
         phases = [(iterations, self.controller, self.alpha_update, ""), (refine, "feedback", FixedAlpha(), " refine")]
@@ -309,23 +329,29 @@ class I2C:
                 i = len(records) + 1
                 start = time.perf_counter()
                 try:
+                    beta = self.beta(i) if covariance else float("nan")
                     graph = graph.with_prior(prior, alpha)
+                    if covariance:
+                        graph = graph.with_beta(beta)
                     posterior, fwd = estep(graph, self.backend, self.smoother)
                     if not np.isfinite(posterior.total_cost):
                         raise NumericalError("non-finite expected cost in the posterior")
                     new_alpha = alpha_update.update(alpha, posterior)
                     new_prior = CONTROLLERS[controller](posterior, prior)
+                    kl = terminal_kl(self.task, posterior.policy(), self.backend) if covariance else float("nan")
                 except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
                     raise _located(error, i, best) from error
                 elapsed = time.perf_counter() - start
-                records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed))
+                records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed, beta, kl))
                 result = I2CResult(posterior.policy(), posterior, _history(records), new_alpha, new_prior, graph,
                                    fwd.linearization)
                 if best is None or not posterior.log_likelihood <= best.posterior.log_likelihood:
                     best = result
                 if progress:
+                    extra = f"  beta {beta:8.4g}  KL(x_T) {kl:10.4g}" if covariance else ""
                     print(f"iter {i:4d}/{total}  cost {posterior.total_cost:12.6g}  alpha {alpha:10.4g}  "
-                          f"log p(z*) {posterior.log_likelihood:12.6g}  {1e3 * elapsed:8.2f} ms{tag}", file=sys.stderr)
+                          f"log p(z*) {posterior.log_likelihood:12.6g}{extra}  {1e3 * elapsed:8.2f} ms{tag}",
+                          file=sys.stderr)
                 if callback is not None:
                     callback(i, posterior, alpha)
                 alpha, prior = new_alpha, new_prior
@@ -344,8 +370,17 @@ def _located(error: Exception, iteration: int, best) -> NumericalError:
 
 
 def _history(records) -> History:
-    columns = np.array(records, dtype=np.float64).reshape(-1, 4).T
+    columns = np.array(records, dtype=np.float64).reshape(-1, 6).T
     return History(*columns)
+
+
+def default_beta(task: Task) -> BetaSchedule:
+    """The terminal distribution's schedule when none is given: beta = 0 (the target itself) when the
+    dynamics are affine without action limits, since the E-step is then exact and EM only has to repeat it
+    until both boundaries hold; otherwise the harmonic annealing beta_i = 1 / i (the robust choice of
+    EXTENSIONS 1: beta = 0 at once diverges on the pendulum)."""
+    exact = task.dynamics.affine(task.horizon) is not None and task.action_limits is None
+    return FixedBeta(0.0) if exact else HarmonicBeta()
 
 
 def _initial_prior(task, control_prior) -> LinearGaussianPolicy:

@@ -18,6 +18,7 @@ import numpy as np
 from gtsam.symbol_shorthand import U, X
 
 from .factors import ControlPriorFactor, CostFactor, DynamicsFactor, InitialStateFactor, to_gtsam
+from .factors.terminal import TerminalDistributionFactor
 from .gaussian import LinearGaussian
 
 #: The order in which a step visits the families' kinds.
@@ -68,12 +69,27 @@ class ControlGraph:
         factors = [InitialStateFactor(task.x0), ControlPriorFactor(prior), DynamicsFactor.from_task(task, stochastic)]
         factors += [f for f in (CostFactor.stage(task.cost, T, dx, du), CostFactor.terminal(task.cost, T, dx))
                     if f is not None]
+        if task.terminal_distribution is not None:  # exclusive with a terminal cost (checked by Task)
+            factors.append(TerminalDistributionFactor(task.terminal_distribution, T))
         return cls(tuple(factors), float(alpha), T, dx, du)
 
     def with_prior(self, prior, alpha: float) -> ControlGraph:
         """The same task with another control prior and alpha (no other factor is rebuilt)."""
         factors = tuple(ControlPriorFactor(prior) if f.kind == "control" else f for f in self.factors)
         return replace(self, factors=factors, alpha=float(alpha))
+
+    def with_beta(self, beta: float) -> ControlGraph:
+        """The graph with the terminal distribution tempered by exponent beta (covariance control's
+        annealing, one value per EM iteration); unchanged without a terminal distribution."""
+        if self.terminal_distribution is None:
+            return self
+        factors = tuple(f.tempered(beta) if f is self.terminal_distribution else f for f in self.factors)
+        return replace(self, factors=factors)
+
+    @property
+    def terminal_distribution(self) -> TerminalDistributionFactor | None:
+        """The terminal-distribution family (covariance control), or None."""
+        return next((f for f in self.factors if isinstance(f, TerminalDistributionFactor)), None)
 
     def with_factor(self, factor) -> ControlGraph:
         """The graph with one more family."""

@@ -324,7 +324,10 @@ class Task:
     action to (the cost sees the commanded action), or None; dt: the time step in
     seconds (for plots; 1.0 for discrete-time tasks); params: the physical parameter
     object of a simulated system (``i2c_fg.plant.make_plant(task)`` builds its plant from it);
-    measurement: the sensor model of a partially observed task (:class:`MeasurementModel`), or None.
+    measurement: the sensor model of a partially observed task (:class:`MeasurementModel`), or None;
+    terminal_distribution: covariance control's target N(mu*, Sigma*) for x_T (a Gaussian, Sigma*
+    positive definite, Sigma* - Sigma_eta,T-1 PSD: the existence condition), exclusive with a terminal
+    cost; the stage cost may be control-only (minimum energy).
     """
 
     dynamics: LinearDynamics | FunctionDynamics
@@ -340,6 +343,7 @@ class Task:
     state_names: tuple[str, ...] | None = field(default=None, compare=False)
     action_names: tuple[str, ...] | None = field(default=None, compare=False)
     measurement: MeasurementModel | None = field(default=None, compare=False)
+    terminal_distribution: Gaussian | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.settings, Settings):
@@ -379,6 +383,26 @@ class Task:
             if self.cost.terminal_h is None and dzT != dx:
                 raise ValueError(f"terminal_target must have dimension dx = {dx} when terminal_h is None, got {dzT}")
             _probe("cost terminal_h", self.cost.terminal_features(probe_x), (1, dzT))
+        if self.terminal_distribution is not None:
+            self._check_terminal_distribution()
+
+    def _check_terminal_distribution(self) -> None:
+        target, dx = self.terminal_distribution, self.dynamics.dim_x
+        if not isinstance(target, Gaussian):
+            raise ValueError(f"terminal_distribution must be an i2c_fg.Gaussian N(mu*, Sigma*), got "
+                             f"{type(target).__name__}")
+        if target.dim != dx:
+            raise ValueError(f"terminal_distribution must have dimension dx = {dx}, got {target.dim}")
+        _checks.symmetric_psd("terminal_distribution cov", target.cov, definite=True)
+        if self.cost.has_terminal:
+            raise ValueError("terminal_distribution and a terminal cost (cost.terminal_target) are exclusive: "
+                             "the terminal distribution replaces the terminal cost; give one of them")
+        noise = np.asarray(self.dynamics.noise(self.horizon))[-1]
+        gap = float(np.min(np.linalg.eigvalsh(target.cov - noise)))
+        if gap < -_checks.PSD_TOL * max(1.0, float(np.max(np.abs(target.cov)))):
+            raise ValueError(f"terminal_distribution cov must be at least the last step's process noise "
+                             f"(Sigma* - Sigma_eta PSD, the existence condition), got min eigenvalue of "
+                             f"Sigma* - Sigma_eta = {gap:.3g}")
 
     def saturate(self, u: Array) -> Array:
         """The applied action: u [N, du] clipped to ``action_limits`` (unchanged without limits)."""

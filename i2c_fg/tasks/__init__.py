@@ -11,7 +11,7 @@ import inspect
 from collections.abc import Callable
 
 from ..problem import Task
-from . import cartpole, double_cartpole, linear, pendulum, quadcopter
+from . import cartpole, double_cartpole, linear, linear_covariance, pendulum, pendulum_covariance, quadcopter
 
 _REGISTRY: dict[str, Callable[..., Task]] = {
     "linear": linear.make,
@@ -19,6 +19,8 @@ _REGISTRY: dict[str, Callable[..., Task]] = {
     "cartpole": cartpole.make,
     "double_cartpole": double_cartpole.make,
     "quadcopter": quadcopter.make,
+    "linear_covariance": linear_covariance.make,
+    "pendulum_covariance": pendulum_covariance.make,
 }
 
 
