@@ -20,6 +20,15 @@ and the distance to the target is the Gaussian KL divergence
     KL(N_c || N*) = 1/2 [tr(Sigma*^-1 Sigma_c) + (mu* - mu_c)^T Sigma*^-1 (mu* - mu_c) - d
                          + ln det Sigma* - ln det Sigma_c].
 
+The E-step with a terminal distribution (:func:`terminal_estep`): the forward filter of the graph
+without it gives the prediction N(m, P) of x_T; the terminal marginal is set to
+p(x_T) ∝ p*(x_T) p_fwd(x_T)^beta, S_T = (Sigma*^-1 + beta P^-1)^-1, s_T = S_T (Sigma*^-1 mu* + beta P^-1 m),
+and the covariance-form RTS sweep runs unchanged from (s_T, S_T). This is exact for every beta, also when
+S_T is wider than P in some direction, where the factor form of the terminal distribution (negative
+information, see :mod:`i2c_fg.factors.terminal`) cannot be eliminated in square-root form. Annealing
+widens the terminal marginal at every iteration (the fixed point Sigma_T = (1 - beta) Sigma* grows as beta
+falls), so the annealed version needs this form.
+
 Annealing (the nonlinear case): EM iteration i (1-based) uses p(x_T) ∝ p*(x_T) p_fwd(x_T)^beta_i with
 beta_i from a schedule: :class:`HarmonicBeta` beta_i = 1 / i (the prediction covariance scaled by i,
 i.e. the temperature rising linearly; the team's recommendation), :class:`LinearBeta` beta falling
@@ -35,8 +44,11 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from . import _checks
-from .gaussian import Gaussian, NotPositiveDefinite, cho_solve, cholesky, symmetrize
+from .estep import Forward, Posterior, forward, rts
+from .gaussian import Gaussian, NotPositiveDefinite, NumericalError, cho_solve, cholesky, symmetrize
+from .graph import ControlGraph
 from .inference import checked_moments
+from .policy import LinearGaussianPolicy
 
 # --- the metric -----------------------------------------------------------------------------------
 
@@ -152,6 +164,44 @@ def control_energy(law: ClosedLoop, policy, R: np.ndarray) -> ControlEnergy:
     KS = K @ law.cov[:-1]
     return ControlEnergy(np.einsum("tu,uv,tv->t", v, R, v), np.einsum("uv,tvx,tux->t", R, KS, K),
                          np.einsum("uv,tvu->t", R, Spi))
+
+
+# --- the E-step with a terminal distribution -------------------------------------------------------
+
+
+def terminal_estep(graph: ControlGraph, backend=None) -> tuple[Posterior, Forward]:
+    """One E-step of a graph with a terminal distribution (module docstring): forward filter without it,
+    terminal marginal set to the tempered target, covariance-form RTS. Returns the posterior (its
+    controller the conditional p(u_t | x_t) of the smoothed joints, its log-likelihood that of the stage
+    costs) and the forward messages of the graph without the terminal distribution, with (s_T, S_T) as
+    their terminal belief."""
+    family = graph.terminal_distribution
+    if family is None:
+        raise ValueError("graph has no terminal distribution: use i2c_fg.estep.estep")
+    rest = graph.without_terminal_distribution()
+    fwd = forward(rest, backend)
+    try:
+        target = family.posterior(fwd.terminal_mean, fwd.terminal_cov)
+    except NotPositiveDefinite:
+        raise NumericalError("the forward prediction of x_T is not positive definite", time_step=graph.horizon) \
+            from None
+    fwd = fwd._replace(terminal_mean=target.mean, terminal_cov=target.cov)
+    mean, cov = rts(fwd)
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise NumericalError("non-finite values in the smoothed marginals")
+    try:
+        controller = LinearGaussianPolicy.from_joint(mean, cov, graph.dim_x)
+    except (NotPositiveDefinite, ValueError) as error:
+        raise NumericalError(f"the posterior controller is not valid: {error}") from None
+    expected = np.zeros(graph.horizon + 1)
+    for cost in rest.costs:  # stage costs only: a terminal distribution excludes a terminal cost
+        steps = np.asarray(cost.steps)
+        m, c = mean[steps], cov[steps]
+        if cost.on_state:
+            m, c = m[:, : graph.dim_x], c[:, : graph.dim_x, : graph.dim_x]
+        expected[steps] += cost.expected_cost(m, c, backend)
+    posterior = Posterior(mean, cov, target, expected, fwd.log_likelihood, rest.cost_rank, controller)
+    return posterior, fwd
 
 
 # --- the annealing schedules ------------------------------------------------------------------------

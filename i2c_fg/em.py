@@ -23,6 +23,7 @@ posterior state marginal (moment-matched at that mean, see ExpertPolicy), and
 Covariance control (a task with a ``terminal_distribution``): before E-step i the graph's terminal
 distribution is tempered to p*(x_T) p_fwd(x_T)^beta_i by a schedule (:mod:`i2c_fg.covariance`; default
 beta = 0 on affine tasks, where the E-step is exact, and the harmonic beta_i = 1 / i otherwise), and the
+E-step is :func:`~i2c_fg.covariance.terminal_estep` (the terminal marginal set, then RTS), and the
 history records beta_i and the KL of the returned policy's closed-loop terminal law to the target
 (exact on affine tasks, moment-matched by the inference backend otherwise).
 """
@@ -40,7 +41,7 @@ import gtsam
 import numpy as np
 
 from . import _checks
-from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_kl
+from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_estep, terminal_kl
 from .estep import SMOOTHERS, Posterior, estep, prior_marginals
 from .gaussian import Gaussian, NumericalError
 from .graph import ControlGraph, Linearization
@@ -208,7 +209,8 @@ class I2CResult(NamedTuple):
     """policy: the posterior controller of the last E-step; posterior: its marginals;
     history: per-iteration records; alpha: the value after the last M-step;
     prior: the control prior the next E-step would use; graph: the graph of the last E-step
-    (with the prior and alpha it used); linearization: that E-step's linear forms."""
+    (with the prior and alpha it used; for covariance control the graph without the terminal distribution,
+    which its E-step sets as x_T's marginal); linearization: that E-step's linear forms."""
 
     policy: LinearGaussianPolicy
     posterior: Posterior
@@ -333,7 +335,10 @@ class I2C:
                     graph = graph.with_prior(prior, alpha)
                     if covariance:
                         graph = graph.with_beta(beta)
-                    posterior, fwd = estep(graph, self.backend, self.smoother)
+                    if covariance:
+                        posterior, fwd = terminal_estep(graph, self.backend)
+                    else:
+                        posterior, fwd = estep(graph, self.backend, self.smoother)
                     if not np.isfinite(posterior.total_cost):
                         raise NumericalError("non-finite expected cost in the posterior")
                     new_alpha = alpha_update.update(alpha, posterior)
@@ -343,8 +348,8 @@ class I2C:
                     raise _located(error, i, best) from error
                 elapsed = time.perf_counter() - start
                 records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed, beta, kl))
-                result = I2CResult(posterior.policy(), posterior, _history(records), new_alpha, new_prior, graph,
-                                   fwd.linearization)
+                result = I2CResult(posterior.policy(), posterior, _history(records), new_alpha, new_prior,
+                                   graph.without_terminal_distribution() if covariance else graph, fwd.linearization)
                 if best is None or not posterior.log_likelihood <= best.posterior.log_likelihood:
                     best = result
                 if progress:

@@ -86,6 +86,10 @@ class ControlGraph:
         factors = tuple(f.tempered(beta) if f is self.terminal_distribution else f for f in self.factors)
         return replace(self, factors=factors)
 
+    def without_terminal_distribution(self) -> ControlGraph:
+        """The graph without its terminal-distribution family (the rest of the model)."""
+        return replace(self, factors=tuple(f for f in self.factors if not isinstance(f, TerminalDistributionFactor)))
+
     @property
     def terminal_distribution(self) -> TerminalDistributionFactor | None:
         """The terminal-distribution family (covariance control), or None."""

@@ -27,9 +27,14 @@ Lambda is PSD exactly when the tempered prediction is wider than the target, P >
 the (tempered) target, Lambda = 0, and the factor carries no information. Eigenvalues of Lambda within
 ``clip_tol`` x lambda_max(Sigma*^-1) below zero are round-off about that fixed point and are set to zero
 (the direction keeps its prediction); a more negative one means the prediction is tighter than the
-target allows, which no Gaussian measurement can undo, and raises NumericalError.
-(The hint's alternative form H = I, noise Sigma*, Omega = R - Sigma* with R = Lambda^-1 needs R, which
-diverges at the fixed point; the whitened rows stay finite there.)
+tempered target, which no PSD factor can widen (the Kalman update only shrinks, square-root elimination
+needs PSD rows), and raises NumericalError. Annealing a falling beta meets exactly that case at every
+iteration once EM tracks the target (the fixed point (1 - beta) Sigma* widens as beta falls), so EM does
+not smooth through this factor: :func:`i2c_fg.covariance.terminal_estep` sets x_T's marginal and runs the
+covariance-form RTS sweep, exact for any sign of Lambda. The factor is the graph's exact model whenever
+Lambda is PSD (always at beta = 0 from a wide prior, e.g. the linear task's first E-step), and is what
+``estep`` and the GTSAM export consume. (The hint's alternative form H = I, noise Sigma*, Omega = R - Sigma*
+with R = Lambda^-1 needs R, which diverges at the fixed point; the whitened rows stay finite there.)
 """
 
 from __future__ import annotations
