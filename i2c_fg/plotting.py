@@ -259,3 +259,57 @@ def propagation_errors(rows: list[dict]):
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def _ellipse(ax, mean: np.ndarray, cov: np.ndarray, **style) -> None:
+    """The 2-sigma ellipse of N(mean, cov) in 2-D."""
+    lam, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    angle = np.linspace(0.0, 2.0 * np.pi, 100)
+    circle = np.stack([np.cos(angle), np.sin(angle)])
+    points = mean[:, None] + 2.0 * V @ (np.sqrt(np.maximum(lam, 0.0))[:, None] * circle)
+    ax.plot(points[0], points[1], **style)
+
+
+def state_distribution(posterior, target, rollouts: np.ndarray | None = None, every: int = 5,
+                       state_names: Sequence[str] | None = None, dims: tuple[int, int] = (0, 1),
+                       title: str | None = None):
+    """Covariance control's picture: the planned (smoothed) state distribution in the plane of two states,
+    means with 2-sigma ellipses every ``every`` steps, the target's 2-sigma ellipse and optional rollouts
+    (states [N, T+1, dx], e.g. ``evaluate(..., sample_policy=True).states``)."""
+    i, j = dims
+    mean, cov = posterior.state_mean, posterior.state_cov
+    names = state_names or [f"x{k}" for k in range(mean.shape[1])]
+    fig, ax = plt.subplots(figsize=(6, 5))
+    if rollouts is not None:
+        for n, x in enumerate(rollouts):
+            ax.plot(x[:, i], x[:, j], color="C0", alpha=0.15, linewidth=0.6, label="rollouts" if n == 0 else None)
+    ax.plot(mean[:, i], mean[:, j], color="C2", marker=".", markersize=3, label="planned mean")
+    sub = np.ix_([i, j], [i, j])
+    for t in range(0, mean.shape[0], every):
+        _ellipse(ax, mean[t, [i, j]], cov[t][sub], color="C2", linewidth=0.8, alpha=0.7)
+    _ellipse(ax, np.asarray(target.mean)[[i, j]], np.asarray(target.cov)[sub], color="C3", linewidth=2.0,
+             label=f"target ({BAND})")
+    ax.plot(*mean[0, [i, j]], "kx", markersize=8, label="x_0")
+    ax.set_xlabel(names[i])
+    ax.set_ylabel(names[j])
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(title or f"planned state distribution ({BAND} every {every} steps), target and rollouts", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def kl_history(hist, title: str | None = None):
+    """KL(closed-loop x_T || target) per EM iteration on a log scale (``History.terminal_kl``), with beta."""
+    if hist.terminal_kl is None or not np.any(np.isfinite(hist.terminal_kl)):
+        raise ValueError("the history has no terminal KL: fit a task with a terminal_distribution")
+    it = np.arange(1, hist.iterations + 1)
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    ax.semilogy(it, np.maximum(hist.terminal_kl, 1e-300), color="C0", label="KL(closed-loop x_T || target)")
+    if hist.beta is not None and np.any(hist.beta > 0):
+        ax.semilogy(it, hist.beta, "--", color="C1", label="beta (annealing)")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("EM iteration")
+    ax.legend(fontsize=8)
+    ax.set_title(title or "terminal KL per EM iteration", fontsize=9)
+    fig.tight_layout()
+    return fig

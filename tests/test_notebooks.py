@@ -50,6 +50,16 @@ PROBES = {
         "truth_cov": "extra['truth'][1].tolist()",
         "moments_2d": "{r['method']: [r['mean_error'], r['cov_error'], r['kl']] for r in study.moments_2d(QUICK)[0]}",
     },
+    "04_covariance_control": {
+        "linear_kl": "float(linear_kl)",
+        "linear_history_kl": "result.history.terminal_kl.tolist()",
+        "energy": "[energy.mean.sum(), energy.feedback.sum(), energy.injected.sum()]",
+        "pendulum_iterations": "int(presult.history.iterations)",
+        "pendulum_kl": "presult.history.terminal_kl.tolist()",
+        "rollout_kl": "float(rollout_kl)",
+        "rollout_mean": "fit.mean.tolist()",
+        "mean_action_kl": "float(mean_action_kl)",
+    },
 }
 
 
@@ -130,3 +140,25 @@ def test_notebook_is_committed_without_outputs(path):
     for cell in nb.cells:
         if cell.cell_type == "code":
             assert not cell.outputs and cell.execution_count is None, f"{path.name} has outputs"
+
+
+def test_covariance_control(monkeypatch):
+    numbers = run_notebook("04_covariance_control", monkeypatch)
+    # the linear task's KL by exact propagation, recomputed here from a fit of the same task
+    from i2c_fg.covariance import closed_loop, kl_gaussian
+
+    task = i2c.tasks.make("linear_covariance")
+    result = i2c.I2C(task).fit()
+    kl = kl_gaussian(closed_loop(task, result.policy).terminal, task.terminal_distribution)
+    assert numbers["linear_kl"] == pytest.approx(kl, rel=1e-6, abs=1e-14)
+    # "from about 0.6 after one iteration to round-off (~1e-14) after 15" (EXTENSIONS 1: 0.59, 8e-15)
+    history = numbers["linear_history_kl"]
+    assert len(history) == 15 and history[0] == pytest.approx(0.59, abs=0.01) and history[-1] < 1e-13
+    # the pendulum in fast mode: 100 iterations, the goal on 2,000 rollouts (measured 6.0e-3),
+    # the mean inside one target std (0.032), the mean action far off (text: orders of magnitude)
+    assert numbers["pendulum_iterations"] == 100
+    assert numbers["rollout_kl"] <= 0.05
+    assert np.all(np.abs(numbers["rollout_mean"]) < np.sqrt(1e-3))
+    assert numbers["mean_action_kl"] > 100 * numbers["rollout_kl"]
+    # "~5e-5 at 100 iterations" (measured 5.3e-5)
+    assert numbers["pendulum_kl"][-1] == pytest.approx(5e-5, rel=0.2)
