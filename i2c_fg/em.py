@@ -42,6 +42,8 @@ import numpy as np
 
 from . import _checks
 from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_estep, terminal_kl
+from .converge import polish as polish_plan
+from .converge import rollout_cost
 from .estep import SMOOTHERS, Posterior, estep, prior_marginals
 from .gaussian import Gaussian, NumericalError
 from .graph import ControlGraph, Linearization
@@ -188,10 +190,12 @@ CONTROLLERS: dict[str, Callable[[Posterior, object], object]] = {
 
 
 class History(NamedTuple):
-    """One entry per EM iteration: the alpha its E-step used, the expected cost
-    under its posterior, log p(z* | alpha) and the wall time of the iteration (s); for covariance
-    control also the beta its terminal distribution used and terminal_kl, KL(closed-loop x_T || target)
-    of its posterior controller (NaN without a terminal distribution; None when built without them)."""
+    """One entry per iteration: the alpha its E-step used, the expected (planned) cost under its posterior,
+    log p(z* | alpha), the wall time of the iteration (s); for covariance control the beta its terminal
+    distribution used and terminal_kl, KL(closed-loop x_T || target) of its posterior controller (NaN
+    without a terminal distribution); rollout_cost, the noise-free rollout cost of its posterior controller's
+    mean from the mean x_0 (what the plan achieves; the planned cost can sit below the true optimum); phase,
+    "em", "refine" or "polish". Fields after ``time`` are None when built without them."""
 
     alpha: np.ndarray
     cost: np.ndarray
@@ -199,6 +203,8 @@ class History(NamedTuple):
     time: np.ndarray
     beta: np.ndarray | None = None
     terminal_kl: np.ndarray | None = None
+    rollout_cost: np.ndarray | None = None
+    phase: np.ndarray | None = None
 
     @property
     def iterations(self) -> int:
@@ -290,17 +296,26 @@ class I2C:
 
     def fit(self, iterations: int | None = None, progress: bool = False, tol: float | None = None,
             callback: Callable[[int, Posterior, float], None] | None = None, refine: int | None = None,
-            max_time: float | None = None) -> I2CResult:
-        """Run EM for ``iterations`` iterations (fewer when the relative change of
-        the expected cost falls below ``tol``, or when ``max_time`` seconds have passed), then ``refine``
-        iterations with the feedback controller and alpha held fixed (also within ``max_time``).
-        ``progress`` prints one line per iteration to stderr; ``callback(i, posterior, alpha)`` is
-        called after each (i counts from 1). iterations and refine default to the task's settings.
+            max_time: float | None = None, polish: int | None = None) -> I2CResult:
+        """Run the phases (each defaulting to the task's settings):
 
-        The refinement is posterior policy iteration started from the last posterior
-        controller: its penalty is centred on the current controller, so the plan
-        barely moves while the gains converge towards their unregularised values.
-        It matters after open-loop or expert EM, whose priors keep shrinking the gains.
+        1. EM: ``iterations`` iterations of the configured controller and alpha strategy, fewer when the
+           relative change of the noise-free rollout cost of the posterior controller falls below ``tol``;
+        2. refine: up to ``refine`` iterations with the feedback controller and alpha held fixed, stopped when
+           the rollout cost has not improved for REFINE_PATIENCE iterations. This posterior policy iteration
+           starts from the last posterior controller: the plan barely moves while the gains converge towards
+           their unregularised values (it matters after open-loop or expert EM, whose priors keep shrinking
+           the gains);
+        3. polish: up to ``polish`` Gauss-Newton iterations about the rollout of the controller, then one
+           E-step with the polished controller as a tight prior (:mod:`i2c_fg.converge`); kept only when its
+           rollout cost is lower. Not for covariance control (its goal is a distribution, not a cost).
+
+        ``max_time`` (s) bounds the whole fit: no iteration starts after it. ``progress`` prints one line
+        per iteration to stderr; ``callback(i, posterior, alpha)`` is called after each (i counts from 1).
+        A RuntimeWarning says when the final planned cost and the rollout cost differ by more than
+        PLAN_ROLLOUT_FACTOR: with process noise and a large alpha the stochastic posterior is risk seeking
+        (the risk-sensitive recursion P~ = (P^-1 + alpha Sigma_eta)^-1 discounts the cost of noise), and its
+        plan is then no estimate of what the policy achieves.
 
         Raises NumericalError naming the (1-based) iteration and the time step when a covariance
         loses definiteness, a value becomes non-finite or the user's functions fail numerically; its
@@ -309,62 +324,151 @@ class I2C:
         settings = self.task.settings
         iterations = _checks.positive_int("iterations", settings.iterations if iterations is None else iterations)
         refine = _checks.positive_int("refine", settings.refine if refine is None else refine, minimum=0)
+        polish = _checks.positive_int("polish", settings.polish if polish is None else polish, minimum=0)
         if tol is not None:
             tol = _checks.positive_float("tol", tol)
         if max_time is not None:
             max_time = _checks.positive_float("max_time", max_time)
-        graph, prior = self.graph, self.prior
-        started = time.perf_counter()
+        run = _Run(self, progress, callback, max_time, iterations + refine + (1 if polish else 0))
         try:
-            alpha = self.alpha_update.start(self.alpha, graph.with_prior(prior, self.alpha), self.backend)
+            alpha = self.alpha_update.start(self.alpha, self.graph.with_prior(self.prior, self.alpha), self.backend)
         except (NumericalError, np.linalg.LinAlgError) as error:
             raise _located(error, 0, None) from error
-        records: list[tuple[float, float, float, float, float, float]] = []
-        covariance = self.task.terminal_distribution is not None
-        result = best = None
-        total = iterations + refine
-        phases = [(iterations, self.controller, self.alpha_update, ""), (refine, "feedback", FixedAlpha(), " refine")]
-        for count, controller, alpha_update, tag in phases:
-            for _ in range(count):
-                if max_time is not None and time.perf_counter() - started > max_time:
-                    break
-                i = len(records) + 1
-                start = time.perf_counter()
-                try:
-                    beta = self.beta(i) if covariance else float("nan")
-                    graph = graph.with_prior(prior, alpha)
-                    if covariance:
-                        graph = graph.with_beta(beta)
-                    if covariance:
-                        posterior, fwd = terminal_estep(graph, self.backend)
-                    else:
-                        posterior, fwd = estep(graph, self.backend, self.smoother)
-                    if not np.isfinite(posterior.total_cost):
-                        raise NumericalError("non-finite expected cost in the posterior")
-                    new_alpha = alpha_update.update(alpha, posterior)
-                    new_prior = CONTROLLERS[controller](posterior, prior)
-                    kl = terminal_kl(self.task, posterior.policy(), self.backend) if covariance else float("nan")
-                except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
-                    raise _located(error, i, best) from error
-                elapsed = time.perf_counter() - start
-                records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed, beta, kl))
-                result = I2CResult(posterior.policy(), posterior, _history(records), new_alpha, new_prior,
-                                   graph.without_terminal_distribution() if covariance else graph, fwd.linearization)
-                if best is None or not posterior.log_likelihood <= best.posterior.log_likelihood:
-                    best = result
-                if progress:
-                    extra = f"  beta {beta:8.4g}  KL(x_T) {kl:10.4g}" if covariance else ""
-                    print(f"iter {i:4d}/{total}  cost {posterior.total_cost:12.6g}  alpha {alpha:10.4g}  "
-                          f"log p(z*) {posterior.log_likelihood:12.6g}{extra}  {1e3 * elapsed:8.2f} ms{tag}",
-                          file=sys.stderr)
-                if callback is not None:
-                    callback(i, posterior, alpha)
-                alpha, prior = new_alpha, new_prior
-                if tol is not None and len(records) > 1 and not tag:
-                    previous = records[-2][1]
-                    if abs(posterior.total_cost - previous) <= tol * max(abs(previous), 1e-300):
-                        break
-        return result
+        prior = self.prior
+        for _ in range(iterations):
+            if run.out_of_time():
+                break
+            alpha, prior = run.iterate(prior, alpha, self.controller, self.alpha_update, "em")
+            if tol is not None and run.rollout_change() <= tol:
+                break
+        best_rollout, stalled = run.last_rollout(), 0
+        for _ in range(refine):
+            if run.out_of_time() or stalled >= REFINE_PATIENCE:
+                break
+            alpha, prior = run.iterate(prior, alpha, "feedback", FixedAlpha(), "refine")
+            stalled = stalled + 1 if not run.last_rollout() < best_rollout * (1.0 - REFINE_TOL) else 0
+            best_rollout = min(best_rollout, run.last_rollout())
+        if polish and self.task.terminal_distribution is None and not run.out_of_time() and run.result is not None:
+            run.polish(polish, alpha)
+        _warn_if_plan_disagrees(run.result)
+        return run.result
+
+
+#: The refine phase stops after this many iterations without a rollout cost REFINE_TOL (relative) lower
+#: than its best.
+REFINE_PATIENCE = 3
+REFINE_TOL = 1e-4
+#: Planned and rollout costs further apart than this factor trigger a warning (see ``I2C.fit``).
+PLAN_ROLLOUT_FACTOR = 10.0
+
+
+class _Run:
+    """The mutable state of one ``fit``: records, the current and best results, progress and timing."""
+
+    def __init__(self, solver: I2C, progress: bool, callback, max_time: float | None, total: int) -> None:
+        self.solver, self.task, self.progress, self.callback = solver, solver.task, progress, callback
+        self.max_time, self.total = max_time, total
+        self.started = time.perf_counter()
+        self.records: list[tuple] = []
+        self.phases: list[str] = []
+        self.graph = solver.graph
+        self.result = self.best = None
+        self.covariance = self.task.terminal_distribution is not None
+
+    def out_of_time(self) -> bool:
+        return self.max_time is not None and time.perf_counter() - self.started > self.max_time
+
+    def last_rollout(self) -> float:
+        return self.records[-1][6] if self.records else float("inf")
+
+    def rollout_change(self) -> float:
+        """Relative change of the rollout cost over the last iteration (inf before two)."""
+        if len(self.records) < 2:
+            return float("inf")
+        previous, now = self.records[-2][6], self.records[-1][6]
+        return abs(now - previous) / max(abs(previous), 1e-300)
+
+    def iterate(self, prior, alpha: float, controller: str, alpha_update, phase: str):
+        """One E-step and M-step; returns the next (alpha, prior)."""
+        solver, i = self.solver, len(self.records) + 1
+        start = time.perf_counter()
+        try:
+            beta = solver.beta(i) if self.covariance else float("nan")
+            graph = self.graph.with_prior(prior, alpha)
+            if self.covariance:
+                graph = graph.with_beta(beta)
+                posterior, fwd = terminal_estep(graph, solver.backend)
+            else:
+                posterior, fwd = estep(graph, solver.backend, solver.smoother)
+            if not np.isfinite(posterior.total_cost):
+                raise NumericalError("non-finite expected cost in the posterior")
+            new_alpha = alpha_update.update(alpha, posterior)
+            new_prior = CONTROLLERS[controller](posterior, prior)
+            kl = terminal_kl(self.task, posterior.policy(), solver.backend) if self.covariance else float("nan")
+            achieved = _rollout_cost(self.task, posterior.policy())
+        except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
+            raise _located(error, i, self.best) from error
+        self._record(i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved,
+                     time.perf_counter() - start, phase)
+        return new_alpha, new_prior
+
+    def polish(self, iterations: int, alpha: float) -> None:
+        """The convergence phase (``i2c_fg.converge``): kept only when it lowers the rollout cost."""
+        solver, i = self.solver, len(self.records) + 1
+        start = time.perf_counter()
+        try:
+            polished = polish_plan(self.task, self.result.policy, iterations=iterations)
+            if not polished.cost < self.last_rollout():
+                return
+            graph = self.graph.with_prior(polished.prior, alpha)
+            posterior, fwd = estep(graph, solver.backend, solver.smoother)
+            achieved = _rollout_cost(self.task, posterior.policy())
+        except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
+            raise _located(error, i, self.best) from error
+        if not achieved < self.last_rollout():
+            return
+        self._record(i, graph, posterior, fwd, alpha, alpha, posterior.policy(), float("nan"), float("nan"),
+                     achieved, time.perf_counter() - start, "polish")
+
+    def _record(self, i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved, elapsed,
+                phase) -> None:
+        self.graph = graph
+        self.records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed, beta, kl, achieved))
+        self.phases.append(phase)
+        columns = np.array(self.records, dtype=np.float64).T
+        history = History(*columns, phase=np.array(self.phases))
+        kept = graph.without_terminal_distribution() if self.covariance else graph
+        self.result = I2CResult(posterior.policy(), posterior, history, new_alpha, new_prior, kept, fwd.linearization)
+        if self.best is None or not posterior.log_likelihood <= self.best.posterior.log_likelihood:
+            self.best = self.result
+        if self.progress:
+            extra = f"  beta {beta:8.4g}  KL(x_T) {kl:10.4g}" if self.covariance else ""
+            tag = "" if phase == "em" else f" {phase}"
+            print(f"iter {i:4d}/{self.total}  cost {posterior.total_cost:12.6g}  rollout {achieved:12.6g}  "
+                  f"alpha {alpha:10.4g}  log p(z*) {posterior.log_likelihood:12.6g}{extra}  "
+                  f"{1e3 * elapsed:8.2f} ms{tag}", file=sys.stderr)
+        if self.callback is not None:
+            self.callback(i, posterior, alpha)
+
+
+def _rollout_cost(task: Task, policy) -> float:
+    """Noise-free rollout cost of the policy's mean; inf when the rollout overflows (a policy that falls over
+    is a bad policy, not a numerical failure of the E-step)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        cost = rollout_cost(task, policy)
+    return cost if np.isfinite(cost) else float("inf")
+
+
+def _warn_if_plan_disagrees(result) -> None:
+    if result is None:
+        return
+    planned, achieved = result.posterior.total_cost, result.history.rollout_cost[-1]
+    if planned > 0 and achieved > 0 and max(planned / achieved, achieved / planned) > PLAN_ROLLOUT_FACTOR:
+        warnings.warn(f"the planned cost {planned:.4g} and the noise-free rollout cost {achieved:.4g} of the "
+                      f"policy differ by more than {PLAN_ROLLOUT_FACTOR:g}x: the plan is no estimate of what the "
+                      "policy achieves (with process noise and a large alpha the stochastic posterior is risk "
+                      "seeking; plan certainty-equivalent with stochastic=False, or lower alpha)",
+                      RuntimeWarning, stacklevel=3)
 
 
 def _located(error: Exception, iteration: int, best) -> NumericalError:
@@ -372,11 +476,6 @@ def _located(error: Exception, iteration: int, best) -> NumericalError:
     if isinstance(error, NumericalError):
         return error.at_iteration(iteration, best)
     return NumericalError(f"{type(error).__name__}: {error}").at_iteration(iteration, best)
-
-
-def _history(records) -> History:
-    columns = np.array(records, dtype=np.float64).reshape(-1, 6).T
-    return History(*columns)
 
 
 def default_beta(task: Task) -> BetaSchedule:

@@ -37,7 +37,7 @@ class Settings:
     ALPHA_UPDATE_NAMES; alpha_ratio: (lower, upper) bounds of alpha_new / alpha_old for
     "ratio_limited"; controller: one of CONTROLLER_NAMES; control_prior: None (N(0, I)), an open-loop
     Gaussian N(mu_u, Sigma_u) or a time-varying prior (a ``LinearGaussianPolicy``); stochastic: plan with
-    the process noise (False: certainty equivalent); iterations and refine: of ``fit``.
+    the process noise (False: certainty equivalent); iterations, refine and polish: the phases of ``fit``.
     """
 
     inference: str = "cubature"
@@ -49,6 +49,7 @@ class Settings:
     stochastic: bool = True
     iterations: int = 50
     refine: int = 0
+    polish: int = 0
 
     def __post_init__(self) -> None:
         _checks.positive_float("alpha", self.alpha)
@@ -63,6 +64,7 @@ class Settings:
             raise ValueError(f"stochastic must be True or False, got {self.stochastic!r}")
         _checks.positive_int("iterations", self.iterations)
         _checks.positive_int("refine", self.refine, minimum=0)
+        _checks.positive_int("polish", self.polish, minimum=0)
 
     def replace(self, **changes) -> Settings:
         """A copy with some fields changed (unknown names raise)."""

@@ -85,9 +85,18 @@ def test_history_and_early_stopping():
     h = result.history
     assert 2 <= h.iterations < 200
     assert h.alpha.shape == h.cost.shape == h.log_likelihood.shape == h.time.shape == (h.iterations,)
-    assert np.all(h.time > 0)
-    assert abs(h.cost[-1] - h.cost[-2]) <= 1e-9 * abs(h.cost[-2])
-    assert h.cost[-1] == pytest.approx(result.posterior.total_cost)
+    assert np.all(h.time > 0) and set(h.phase) == {"em"}
+    # tol is on the noise-free rollout cost of the posterior controller: the last change is below it
+    assert abs(h.rollout_cost[-1] - h.rollout_cost[-2]) <= 1e-9 * h.rollout_cost[-2]
+    # the recorded rollout cost is what the policy achieves: an independent rollout, never below LQR's
+    x = [task.x0.mean]
+    for t in range(task.horizon):
+        x.append(task.dynamics.A @ x[-1] + task.dynamics.B @ result.policy(t, x[-1]) + task.dynamics.c)
+    u = np.stack([result.policy(t, x[t]) for t in range(task.horizon)])
+    assert h.rollout_cost[-1] == pytest.approx(task.trajectory_cost(np.array(x), u).sum(), rel=1e-12)
+    lqr = i2c.task_lqr(task)
+    x_lqr, u_lqr = lqr.rollout(task.x0.mean)
+    assert h.rollout_cost[-1] >= task.trajectory_cost(x_lqr, u_lqr).sum() * (1 - 1e-12)
 
 
 def test_progress_prints_one_line_per_iteration(capsys):
@@ -113,8 +122,9 @@ def _exploding_task(bad_iteration_calls: int):
 
 
 def test_non_finite_dynamics_are_reported_with_iteration_and_time_step_and_best_result_kept():
-    # the Task probe is call 1; each E-step then makes 10 calls: fail in the third iteration, at step 3
-    task, calls = _exploding_task(bad_iteration_calls=1 + 2 * 10 + 3)
+    # the Task probe is call 1; each iteration then makes 20 calls (10 in the E-step, 10 in the rollout of
+    # its controller): fail in the third iteration's E-step, at step 3
+    task, calls = _exploding_task(bad_iteration_calls=1 + 2 * 20 + 3)
     solver = i2c.I2C(task, inference="cubature", alpha=1.0, alpha_update="fixed")
     with pytest.raises(i2c.NumericalError) as info:
         solver.fit(iterations=5)

@@ -19,9 +19,10 @@ LAYERS = {
     "inference": ["inference"],
     "factors": ["factors"],
     "graph": ["graph", "nonlinear_graph"],
-    "estep": ["estep", "kernels"],
-    "em": ["em", "covariance"],
-    "edges": ["evaluate", "plant", "plotting", "baselines", "mpc", "estimation", "sweep", "sweeps", "studies",
+    # the baselines need only the problem layer; EM's convergence phase uses their Gauss-Newton recursion
+    "estep": ["estep", "kernels", "baselines"],
+    "em": ["em", "covariance", "converge"],
+    "edges": ["evaluate", "plant", "plotting", "mpc", "estimation", "sweep", "sweeps", "studies",
               "cli", "__main__", "__init__"],
 }
 ORDER = list(LAYERS)

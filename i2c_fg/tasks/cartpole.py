@@ -59,5 +59,5 @@ def make(horizon: int = 500, params: PoleChainParams = PARAMS, seed: int = 0, in
         terminal_features=terminal_features, terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 0.0]),
         terminal_weight=np.diag(weights),
         settings={"inference": "cubature", "alpha": 1.0 / 80.0, "alpha_update": "closed_form",
-                  "controller": "expert", "sigma_u": 3.0, "iterations": 100, "refine": 10},
+                  "controller": "expert", "sigma_u": 3.0, "iterations": 100, "refine": 10, "polish": 100},
         seed=seed)

@@ -64,5 +64,5 @@ def make(horizon: int = 250, params: PoleChainParams = PARAMS, seed: int = 0, in
         weight=np.diag(np.r_[weights, 1e-4]), terminal_features=terminal_features,
         terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0]), terminal_weight=np.diag(weights),
         settings={"inference": "cubature", "alpha": 20.0, "alpha_update": "ratio_limited",
-                  "controller": "expert", "sigma_u": 3.0, "iterations": 200, "refine": 10},
+                  "controller": "expert", "sigma_u": 3.0, "iterations": 200, "refine": 10, "polish": 100},
         seed=seed)

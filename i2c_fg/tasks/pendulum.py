@@ -75,7 +75,7 @@ def make(horizon: int = 100, seed: int = 0, noise: float = 1e-5) -> Task:
     mu_u = 0.01 * np.random.default_rng(seed).standard_normal((horizon, 1))
     settings = Settings(inference="cubature", alpha=1.0 / 100.0, alpha_update="closed_form", controller="expert",
                         control_prior=LinearGaussianPolicy.open_loop(mu_u, 0.5 * np.eye(1), horizon, 2),
-                        iterations=200)
+                        iterations=200, polish=100)
     return Task(dyn, cost, Gaussian(np.array([np.pi, 0.0]), 1e-5 * np.eye(2)), horizon, name="pendulum",
                 settings=settings, action_limits=(np.array([-U_MAX]), np.array([U_MAX])), dt=DT,
                 success=lambda x: bool(np.cos(x[0]) > 0.99 and abs(x[1]) < 0.5),
