@@ -64,8 +64,9 @@ def polish(task: Task, policy, iterations: int = 100, tol: float = 1e-7) -> Poli
     iterations: at most this many; tol: the relative cost change at which it stops.
     """
     start = time.perf_counter()
-    _, actions = rollout(task, policy, task.x0.mean)
-    result = ilqr(task, iterations=iterations, initial_actions=actions, lambda_init=1e-3, tol_fun=tol)
+    with np.errstate(over="ignore", invalid="ignore"):  # rejected line-search steps may overflow the model
+        _, actions = rollout(task, policy, task.x0.mean)
+        result = ilqr(task, iterations=iterations, initial_actions=actions, lambda_init=1e-3, tol_fun=tol)
     T, du = result.actions.shape
     prior = LinearGaussianPolicy(result.policy.K, result.policy.k,
                                  PRIOR_VARIANCE * np.broadcast_to(np.eye(du), (T, du, du)))
