@@ -50,17 +50,17 @@ import numpy as np
 from gtsam.symbol_shorthand import U, X
 from scipy.linalg import lapack, solve_triangular
 
+from . import kernels
 from .gaussian import (
     Gaussian,
     LinearGaussian,
     NotPositiveDefinite,
     NumericalError,
-    linear_from_moments,
-    psd_root,
     symmetrize,
 )
 from .graph import ControlGraph, Linearization
-from .policy import LinearGaussianPolicy
+from .inference.quadrature import sqrt_cov
+from .policy import ExpertPolicy, LinearGaussianPolicy
 
 _LOG_2PI = math.log(2.0 * math.pi)
 SMOOTHERS = ("information", "rts", "gtsam")
@@ -148,13 +148,11 @@ class Forward(NamedTuple):
     linearization: Linearization
 
 
-# --- the typed steps ------------------------------------------------------------------------------
+# --- the typed steps (compiled: i2c_fg.kernels; the sweeps below call them) -----------------------
 
 def condition_on_prior(m: np.ndarray, P: np.ndarray, lin: LinearGaussian) -> tuple[np.ndarray, np.ndarray]:
     """Joint of tau = [x; u] from x ~ N(m, P) and u = K x + k + N(0, Sigma): (mu [d], C [d, d])."""
-    K, k, Sigma = lin
-    KP = K @ P
-    return np.concatenate([m, K @ m + k]), np.block([[P, KP.T], [KP, KP @ K.T + Sigma]])
+    return kernels.condition_on_prior(m, P, *lin)
 
 
 def condition_on_measurement(mu: np.ndarray, C: np.ndarray, moments, target: np.ndarray, R: np.ndarray, t: int,
@@ -164,28 +162,21 @@ def condition_on_measurement(mu: np.ndarray, C: np.ndarray, moments, target: np.
     Returns (mu', C', innovation v, lower Cholesky factor of S = S_y + R).
     """
     mu_y, S_y, C_vy = moments
-    S = S_y + R
-    L, info = lapack.dpotrf(S, lower=1, clean=1)
+    mu, C, v, L, info = kernels.condition_on_measurement(mu, C, mu_y, S_y, C_vy, target, R)
     if info != 0:
-        raise _not_pd(f"{what} innovation covariance", S, t)
-    v = target - mu_y
-    SiCT = lapack.dpotrs(L, C_vy.T, lower=1)[0]  # S^-1 C_vy^T
-    C_new = C - C_vy @ SiCT
-    return mu + SiCT.T @ v, 0.5 * (C_new + C_new.T), v, L
+        raise _not_pd(f"{what} innovation covariance", S_y + R, t)
+    return mu, C, v, L
 
 
 def predict(moments, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """x' = g(tau) + N(0, Q) with moments (mu_y, S_y, C_tau_y): (m', P', Cov(x', tau))."""
-    mu_y, S_y, C_vy = moments
-    P = S_y + Q
-    return mu_y, 0.5 * (P + P.T), C_vy.T
+    """x' = g(tau) + N(0, Q) with moments (mu_y, S_y, C_tau_y): (m', P', Cov(x', tau)); P' is checked
+    for positive definiteness by the caller (``info`` of :func:`i2c_fg.kernels.predict`)."""
+    return kernels.predict(*moments, Q)[:3]
 
 
 def affine_moments(lin: LinearGaussian, mu: np.ndarray, C: np.ndarray):
     """Exact moments of y = H v + b + N(0, Omega) under N(mu, C)."""
-    H, b, Omega = lin
-    CH = C @ H.T
-    return H @ mu + b, H @ CH + Omega, CH
+    return kernels.affine_moments(*lin, mu, C)
 
 
 def _not_pd(what: str, M: np.ndarray, t: int) -> NumericalError:
@@ -201,11 +192,89 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
     """The forward sweep (module docstring). ``condition=False`` skips the measurements, giving the
     prior (simulated) beliefs of the control prior.
 
+    Graphs of the standard shape (initial, control, stage and terminal cost, dynamics) whose nonlinear
+    families carry compiled model functions (``compiled``), or are affine, sweep in one compiled call
+    (:func:`i2c_fg.kernels.forward_sweep`); every other graph steps in Python around the user's batched
+    functions, one call per factor and step, with the same compiled kernels for the algebra.
+
     Overflow is not warned about but detected: a non-finite or indefinite covariance raises
     NumericalError at its time step.
     """
     with np.errstate(over="ignore", invalid="ignore"):
+        plan = _compiled_plan(graph, backend)
+        if plan is not None:
+            return _compiled_forward(graph, plan, condition)
         return _forward(graph, backend, condition)
+
+
+def _contiguous(*arrays):
+    """float64, C-contiguous and writeable (the kernels' one array type: every other layout would be
+    another compiled specialisation)."""
+    out = []
+    for a in arrays:
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        out.append(a if a.flags.writeable else a.copy())
+    return tuple(out)
+
+
+class _ControlArrays(NamedTuple):
+    """A control prior as stacked arrays for the kernels: the affine (K, k, Sigma) when ``expert`` is
+    False, else the expert mixture's parts (closed loop K, k, Sigma_pi; open loop mu_u, Sigma_u; the
+    planned state marginal and its whitening)."""
+
+    expert: bool
+    K: np.ndarray
+    k: np.ndarray
+    S: np.ndarray
+    mu_ol: np.ndarray
+    S_ol: np.ndarray
+    state_mean: np.ndarray
+    whiten: np.ndarray
+
+
+def _control_arrays(family) -> _ControlArrays | None:
+    """The control family's stacked arrays, or None for a prior the kernels do not know (formed in Python)."""
+    if family.affine is not None:
+        K, k, S = _contiguous(*family.affine)
+        T, du, dx = K.shape
+        return _ControlArrays(False, K, k, S, k, S, np.zeros((T, dx)), np.zeros((T, dx, dx)))
+    policy = family.policy
+    if isinstance(policy, ExpertPolicy):
+        cl, ol = policy.closed_loop, policy.open_loop
+        return _ControlArrays(True, *_contiguous(cl.K, cl.k, cl.cov, ol.k, ol.cov, policy.state_mean,
+                                                 policy._whiten))
+    return None
+
+
+def _control_at(arrays: _ControlArrays | None, family, t: int, mu: np.ndarray):
+    if arrays is None:
+        return tuple(family.linear_at(t, mu))
+    if arrays.expert:
+        return kernels.expert_gaussian(mu, arrays.K[t], arrays.k[t], arrays.S[t], arrays.mu_ol[t], arrays.S_ol[t],
+                                       arrays.state_mean[t], arrays.whiten[t])
+    return arrays.K[t], arrays.k[t], arrays.S[t]
+
+
+def _point_moments(g, mean: np.ndarray, cov: np.ndarray, rule, dim_y: int, what: str, t: int):
+    """Moments of g under N(mean, cov) from a point-set rule, streamed through the compiled kernel."""
+    xi, w_m, w_c = rule
+    X, info = kernels.sigma_points(mean, cov, xi)
+    if info != 0:
+        try:
+            X = kernels.points_from_root(mean, sqrt_cov(cov), xi)
+        except NumericalError as error:
+            raise NumericalError(f"{what} factor: {error.detail}", time_step=t) from None
+    Y = g(X)
+    if not (isinstance(Y, np.ndarray) and Y.dtype == np.float64 and Y.flags.c_contiguous):
+        Y = np.ascontiguousarray(Y, dtype=np.float64)
+    if Y.shape != (X.shape[0], dim_y):
+        raise NumericalError(f"{what} factor: function returned shape {list(Y.shape)} for {X.shape[0]} points, "
+                             f"expected [{X.shape[0]}, {dim_y}]", time_step=t)
+    mu_y, S_y, C_vy, finite = kernels.weighted_moments(X, Y, mean, w_m, w_c)
+    if not finite:
+        raise NumericalError(f"{what} factor: function returned non-finite values at "
+                             f"{int(np.sum(~np.isfinite(Y).all(1)))} of {X.shape[0]} points", time_step=t)
+    return mu_y, S_y, C_vy
 
 
 def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
@@ -218,41 +287,51 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
     cross = np.empty((T, dx, d))
     # per nonlinear family: its moments and input beliefs at each step, linearised in one batch afterwards
     records: dict[int, list] = {i: [] for i, f in enumerate(graph.factors) if f.affine is None}
-    innovations: list[tuple[np.ndarray, np.ndarray]] = []
+    stacked = {i: _contiguous(*f.affine) for i, f in enumerate(graph.factors) if f.affine is not None}
+    rules = {} if backend is None else {n: backend.rule(n) for n in (dx, d)}
+    control = {i: _control_arrays(f) for i, f in enumerate(graph.factors) if f.kind == "control"}
+    noises = {i: _contiguous(f.noise(f.steps[0], alpha))[0] for i, f in enumerate(graph.factors)
+              if f.kind == "measurement"}  # the cost's I / alpha is the same at every step
+    log_lik = 0.0
     initial = graph.initial
-    mu, C = initial.target(0), initial.noise(0, alpha)
+    mu, C = _contiguous(initial.target(0), initial.noise(0, alpha))
     for t in range(T + 1):
         pred_mean[t], pred_cov[t] = mu, C
         for i in graph.at(t):
             family = graph.factors[i]
             kind = family.kind
             if kind == "control":
-                lin = family.linear_at(t, mu)
+                lin = _control_at(control[i], family, t, mu)
                 if i in records:
                     records[i].append(lin)
-                mu, C = condition_on_prior(mu, C, lin)
+                mu, C = kernels.condition_on_prior(mu, C, *lin)
                 prior_mean[t], prior_cov[t] = mu, C
             elif kind == "measurement":
                 if condition:
-                    mu, C, v, L = _measure(family, i, t, mu, C, dx, alpha, backend, records)
-                    innovations.append((v, L))
+                    mu, C, v, L = _measure(family, i, t, mu, C, dx, stacked, rules, backend, records,
+                                           noises[i] if getattr(family, "is_cost", False)
+                                           else family.noise(t, alpha))
+                    log_lik += kernels.innovation_log_density(v, L)
             elif kind == "dynamics":
                 filt_mean[t], filt_cov[t] = mu, C
-                if family.affine is not None:
-                    moments = affine_moments(_at(family.affine, t), mu, C)
+                if i in stacked:
+                    H, b, Omega = stacked[i]
+                    moments = kernels.affine_moments(H[t], b[t], Omega[t], mu, C)
+                elif rules.get(d) is not None:
+                    moments = _point_moments(family.function(t), mu, C, rules[d], dx, "dynamics", t)
+                    records[i].append((*moments, mu, C))
                 else:
                     moments = family.moments(t, mu, C, backend)
-                    records[i].append((moments, mu, C))
-                mu, C, cross[t] = predict(moments, family.noise(t, alpha))
-                if lapack.dpotrf(C, lower=1, clean=1)[1] != 0:
+                    records[i].append((*moments, mu, C))
+                mu, C, cross[t], info = kernels.predict(*_contiguous(*moments), family.noise(t, alpha))
+                if info != 0:
                     raise _not_pd("predicted state covariance", C, t + 1)
     _check_finite(("predicted state covariance", pred_cov), ("predicted mean", pred_mean),
                   ("filtered mean", filt_mean))
-    log_lik = float("nan")
     if condition:
-        log_lik = sum(-0.5 * (float(w @ w) + 2.0 * float(np.log(np.diag(L)).sum()) + v.shape[0] * _LOG_2PI)
-                      for v, L in innovations for w in (solve_triangular(L, v, lower=True),))
         log_lik += sum(f.log_normalizer(alpha) for f in graph.costs)
+    else:
+        log_lik = float("nan")
     lin = Linearization()
     for i, family in enumerate(graph.factors):
         if family.affine is not None:
@@ -262,52 +341,176 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
         elif not records[i]:  # a measurement not conditioned on (prior simulation): no linearisation exists
             lin[i] = None
         else:
-            lin[i] = _linearize_records(family, records[i])
+            lin[i] = _linearize_records(family, [np.stack(p) for p in zip(*records[i])])
     return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C,
                    float(log_lik), lin)
 
 
-def _measure(family, i, t, mu, C, dx, alpha, backend, records):
+def _measure(family, i, t, mu, C, dx, stacked, rules, backend, records, noise):
     """Condition the belief (tau_t, or x_T at the end) on one measurement family's factor at t."""
     n = mu.shape[0]
     sub = family.on_state and n > dx  # a measurement of x_t while the belief is over tau_t
-    mean_in, cov_in = (mu[:dx], C[:dx, :dx]) if sub else (mu, C)
-    if family.affine is not None:
-        moments = affine_moments(_at(family.affine, t, family), mean_in, cov_in)
+    mean_in, cov_in = (mu[:dx], np.ascontiguousarray(C[:dx, :dx])) if sub else (mu, C)
+    if i in stacked:
+        j = t - family.steps[0]
+        H, b, Omega = stacked[i]
+        moments = kernels.affine_moments(H[j], b[j], Omega[j], mean_in, cov_in)
     else:
-        moments = family.moments(t, mean_in, cov_in, backend)
-        records[i].append((moments, mean_in, cov_in))
+        rule = rules.get(mean_in.shape[0])
+        if rule is not None and getattr(family, "is_cost", False):
+            moments = _point_moments(family.function(t), mean_in, cov_in, rule, family.measurement.rows,
+                                     family.name, t)
+        else:
+            moments = _contiguous(*family.moments(t, mean_in, cov_in, backend))
+        records[i].append((*moments, mean_in, cov_in))
     if sub:  # Cov(tau, y) = C_tau,x P_x^-1 C_x,y (exact under the statistical linearisation)
         mu_y, S_y, C_xy = moments
-        moments = (mu_y, S_y, C[:, :dx] @ lapack.dpotrs(lapack.dpotrf(cov_in, lower=1, clean=1)[0], C_xy,
-                                                         lower=1)[0])
-    return condition_on_measurement(mu, C, moments, family.target(t), family.noise(t, alpha), t, family.name)
+        C_vy, info = kernels.state_cross(C, cov_in, C_xy)
+        if info != 0:
+            raise NumericalError(f"{family.name} factor: the belief covariance is not positive definite",
+                                 time_step=t)
+        moments = (mu_y, S_y, C_vy)
+    return condition_on_measurement(mu, C, moments, _contiguous(family.target(t))[0], noise, t, family.name)
 
 
-def _at(stacked: LinearGaussian, t: int, family=None) -> LinearGaussian:
-    i = t if family is None else t - family.steps[0]
-    return LinearGaussian(stacked.H[i], stacked.b[i], stacked.Omega[i])
-
-
-def _linearize_records(family, rows) -> LinearGaussian:
-    """The statistical linearisations of all steps of a nonlinear family, in one batch."""
-    mu_y = np.stack([r[0][0] for r in rows])
-    S_y = np.stack([r[0][1] for r in rows])
-    C_vy = np.stack([r[0][2] for r in rows])
-    mean, cov = np.stack([r[1] for r in rows]), np.stack([r[2] for r in rows])
-    try:
-        return linear_from_moments(mu_y, S_y, C_vy, mean, cov)
-    except NotPositiveDefinite as error:
-        t = family.steps[getattr(error, "index", 0) or 0]
+def _linearize_records(family, stacked) -> LinearGaussian:
+    """The statistical linearisations of all steps of a nonlinear family, in one batch:
+    stacked = (mu_y [S, dy], S_y, C_vy, mean [S, n], cov [S, n, n])."""
+    H, b, Omega, info = kernels.linear_from_moments(*_contiguous(*stacked))
+    if info != 0:
         raise NumericalError(f"{family.kind} factor: the belief covariance is not positive definite",
-                             time_step=t) from None
+                             time_step=family.steps[info - 1])
+    return LinearGaussian(H, b, Omega)
 
 
 def _check_finite(*named: tuple[str, np.ndarray]) -> None:
     for name, value in named:
+        if math.isfinite(float(value.sum())):
+            continue
         finite = np.all(np.isfinite(value.reshape(value.shape[0], -1)), axis=1)
         if not finite.all():
             raise NumericalError(f"non-finite values in the {name}", time_step=int(np.argmin(finite)))
+
+
+# --- the compiled sweep ---------------------------------------------------------------------------
+
+class _Plan(NamedTuple):
+    """What the compiled sweep needs of a standard graph: the family indices and the compiled functions
+    (None for an affine family, or a cost family that is absent), and the backend's rules."""
+
+    control: int
+    stage: int | None
+    dynamics: int
+    terminal: int | None
+    f: object
+    h: object
+    h_T: object
+    rule_tau: tuple
+    rule_x: tuple
+
+
+def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
+    """A plan for the compiled sweep, or None when a family is neither affine nor compiled, when the
+    graph has families beyond initial, control, dynamics and one stage and one terminal cost, or when the
+    backend is not a point-set rule."""
+    index = {"control": None, "dynamics": None, "stage": None, "terminal": None}
+    for i, f in enumerate(graph.factors):
+        if f.kind in ("control", "dynamics"):
+            index[f.kind] = i
+        elif f.kind == "measurement":
+            where = "terminal" if tuple(f.steps) == (graph.horizon,) and f.on_state else "stage"
+            if where == "stage" and (f.on_state or tuple(f.steps) != tuple(range(graph.horizon))):
+                return None
+            if index[where] is not None or not getattr(f, "is_cost", False):
+                return None
+            index[where] = i
+    funcs = {}
+    for where in ("dynamics", "stage", "terminal"):
+        i = index[where]
+        family = None if i is None else graph.factors[i]
+        if family is None or family.affine is not None:
+            funcs[where] = None
+            continue
+        compiled = getattr(family, "compiled", None)  # the protocol's optional compiled model function
+        if compiled is None:
+            return None
+        funcs[where] = compiled
+    if _control_arrays(graph.factors[index["control"]]) is None:
+        return None
+    if any(f is not None for f in funcs.values()):
+        rule_tau = None if backend is None else backend.rule(graph.dim_x + graph.dim_u)
+        rule_x = None if backend is None else backend.rule(graph.dim_x)
+        if rule_tau is None or rule_x is None:
+            return None
+    else:  # an affine graph: the rules are not used
+        rule_tau = (np.zeros((1, graph.dim_x + graph.dim_u)), np.ones(1), np.ones(1))
+        rule_x = (np.zeros((1, graph.dim_x)), np.ones(1), np.ones(1))
+    return _Plan(index["control"], index["stage"], index["dynamics"], index["terminal"], funcs["dynamics"],
+                 funcs["stage"], funcs["terminal"], _contiguous(*rule_tau), _contiguous(*rule_x))
+
+
+def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool) -> Forward:
+    T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
+    alpha = graph.alpha
+    control = _control_arrays(graph.factors[plan.control])
+    dyn = graph.factors[plan.dynamics]
+    Q = _contiguous(dyn.noise_cov)[0]
+    if plan.f is None:
+        F, c, _ = _contiguous(*dyn.affine)
+        low = high = np.zeros(du)
+    else:
+        F, c = np.zeros((T, dx, dx + du)), np.zeros((T, dx))
+        low, high = ((np.full(du, -np.inf), np.full(du, np.inf)) if dyn.limits is None
+                     else _contiguous(*dyn.limits))
+    stage = None if plan.stage is None else graph.factors[plan.stage]
+    terminal = None if plan.terminal is None else graph.factors[plan.terminal]
+    E = np.zeros((T, 0, dx + du)) if stage is None else _contiguous(stage.measurement.E)[0]
+    y_star = np.zeros((T, 0)) if stage is None else _contiguous(stage.measurement.target)[0]
+    E_T = np.zeros((0, dx)) if terminal is None else _contiguous(terminal.measurement.E[0])[0]
+    y_T = np.zeros(0) if terminal is None else _contiguous(terminal.measurement.target[0])[0]
+    initial = graph.initial
+    m0, P0 = _contiguous(initial.target(0), initial.noise(0, alpha))
+    out = kernels.run_forward_sweep(
+        plan.f, plan.h, plan.h_T, m0, P0, Q, F, c, low, high, *control, E, y_star, E_T, y_T, float(alpha),
+        *plan.rule_tau, *plan.rule_x, bool(condition))
+    messages, rec, log_lik, status, step = out
+    if status != 0:
+        raise _sweep_failure(status, step, messages)
+    prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C = messages
+    lin_K, lin_k, lin_S, st_mu, st_S, st_C, dyn_mu, dyn_S, dyn_C, tm_mu, tm_S, tm_C = rec
+    _check_finite(("predicted state covariance", pred_cov), ("predicted mean", pred_mean),
+                  ("filtered mean", filt_mean))
+    lin = Linearization()
+    for i, family in enumerate(graph.factors):
+        if family.affine is not None:
+            lin[i] = family.affine
+        elif i == plan.control:
+            lin[i] = LinearGaussian(lin_K, lin_k, lin_S)
+        elif i == plan.dynamics:
+            lin[i] = _linearize_records(family, (dyn_mu, dyn_S, dyn_C, filt_mean, filt_cov))
+        elif not condition:
+            lin[i] = None
+        elif i == plan.stage:
+            lin[i] = _linearize_records(family, (st_mu, st_S, st_C, prior_mean, prior_cov))
+        else:
+            lin[i] = _linearize_records(family, (tm_mu, tm_S, tm_C, pred_mean[T:], pred_cov[T:]))
+    if condition:
+        log_lik += sum(f.log_normalizer(alpha) for f in graph.costs)
+    else:
+        log_lik = float("nan")
+    return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C,
+                   float(log_lik), lin)
+
+
+_SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
+                   2: "cost factor: function returned non-finite values",
+                   3: "the cost innovation covariance lost positive definiteness",
+                   4: "the predicted state covariance lost positive definiteness",
+                   5: "the belief covariance is not positive definite"}
+
+
+def _sweep_failure(status: int, step: int, messages) -> NumericalError:
+    return NumericalError(_SWEEP_FAILURES[int(status)], time_step=int(step))
 
 
 # --- the backward passes --------------------------------------------------------------------------
@@ -329,82 +532,72 @@ def _whitened_rows(lin: LinearGaussian, target: np.ndarray, cov: np.ndarray, t: 
     return solve_triangular(L, lin.H, lower=True), solve_triangular(L, target - lin.b, lower=True)
 
 
+def _whitened_stack(H: np.ndarray, rhs: np.ndarray, cov: np.ndarray, steps, what: str):
+    """W_t H_t and W_t rhs_t with W_t = chol(cov_t)^-1 for a stack of steps (batched)."""
+    try:
+        L = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        bad = next(j for j in range(cov.shape[0]) if lapack.dpotrf(cov[j], lower=1)[1] != 0)
+        raise _not_pd(f"{what} factor covariance", cov[bad], steps[bad]) from None
+    return np.linalg.solve(L, H), np.linalg.solve(L, rhs[..., None])[..., 0]
+
+
 def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
     """The exact posterior of the linear graph ``lin`` by square-root information elimination (module
-    docstring): the posterior controller from the triangular factors, then the marginals forward."""
+    docstring): the posterior controller from the triangular factors, then the marginals forward
+    (:func:`i2c_fg.kernels.information_backward`)."""
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     d = dx + du
     alpha = graph.alpha
-    measurements = [[] for _ in range(T + 1)]  # (on_state, W H, W (y* - b)) per step
+    stage_rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (steps < T, W H over tau, W (y* - b))
+    terminal_rows: list[tuple[np.ndarray, np.ndarray]] = []
     control = dynamics = None
     for i, family in enumerate(graph.factors):
         if family.kind == "measurement":
             if lin[i] is None:
                 continue
-            for j, t in enumerate(family.steps):
-                part = LinearGaussian(lin[i].H[j], lin[i].b[j], lin[i].Omega[j])
-                cov = part.Omega + family.noise(t, alpha)
-                measurements[t].append((family.on_state or t == T,
-                                        *_whitened_rows(part, family.target(t), cov, t, family.name)))
+            steps = np.asarray(family.steps)
+            H, b, Omega = lin[i]
+            noise = np.stack([family.noise(t, alpha) for t in steps])
+            target = np.stack([family.target(t) for t in steps])
+            WH, Wr = _whitened_stack(H, target - b, Omega + noise, steps, family.name)
+            on_x = family.on_state or H.shape[-1] == dx
+            stage = steps < T
+            if stage.any():
+                A = WH[stage]
+                if on_x:
+                    A = np.concatenate([A, np.zeros((A.shape[0], A.shape[1], du))], axis=2)
+                stage_rows.append((steps[stage], A, Wr[stage]))
+            if (~stage).any():
+                terminal_rows.append((WH[~stage][0][:, :dx], Wr[~stage][0]))
         elif family.kind == "control":
-            control = (family, lin[i])
+            control = lin[i]
         elif family.kind == "dynamics":
             dynamics = (family, lin[i])
-    # message on x_T from its measurements
-    rows = [(A, r) for _, A, r in measurements[T]]
-    R = np.vstack([A for A, _ in rows]) if rows else np.zeros((0, dx))
-    dvec = np.concatenate([r for _, r in rows]) if rows else np.zeros(0)
-    K, k, Spi = np.empty((T, du, dx)), np.empty((T, du)), np.empty((T, du, du))
-    G, g, Sw = np.empty((T, dx, d)), np.empty((T, dx)), np.empty((T, dx, dx))
-    ncol = dx + du + dx + 1
-    eye_x = np.eye(dx)
+    rows = sum(A.shape[1] for _, A, _ in stage_rows)
+    A, r = np.zeros((T, rows, d)), np.zeros((T, rows))
+    col = 0
+    for steps, Ai, ri in stage_rows:
+        n = Ai.shape[1]
+        A[steps, col:col + n], r[steps, col:col + n] = Ai, ri
+        col += n
+    A_T = np.vstack([a for a, _ in terminal_rows]) if terminal_rows else np.zeros((0, dx))
+    r_T = np.concatenate([b for _, b in terminal_rows]) if terminal_rows else np.zeros(0)
     dfam, dlin = dynamics
-    cfam, clin = control
-    for t in range(T - 1, -1, -1):
-        F, c = dlin.H[t], dlin.b[t]
-        Lq = psd_root(dlin.Omega[t] + dfam.noise(t, alpha))[0]
-        blocks = [np.hstack([R @ Lq, R @ F[:, dx:], R @ F[:, :dx], (dvec - R @ c)[:, None]]),
-                  np.hstack([eye_x, np.zeros((dx, d + 1))])]
-        Wpi, wk = _whitened_rows(LinearGaussian(np.eye(du), np.zeros(du), clin.Omega[t]), clin.b[t],
-                                 clin.Omega[t], t, "control prior")
-        blocks.append(np.hstack([np.zeros((du, dx)), Wpi, -Wpi @ clin.H[t], wk[:, None]]))
-        for on_state, A, r in measurements[t]:
-            Au, Ax = (np.zeros((A.shape[0], du)), A) if on_state else (A[:, dx:], A[:, :dx])
-            blocks.append(np.hstack([np.zeros((A.shape[0], dx)), Au, Ax, r[:, None]]))
-        M = np.vstack(blocks)
-        if M.shape[0] < ncol:
-            M = np.vstack([M, np.zeros((ncol - M.shape[0], ncol))])
-        Rt = np.linalg.qr(M, mode="r")
-        Rww, Rwu, Rwx, dw = Rt[:dx, :dx], Rt[:dx, dx:d], Rt[:dx, d:d + dx], Rt[:dx, -1]
-        Ruu, Rux, du_ = Rt[dx:d, dx:d], Rt[dx:d, d:d + dx], Rt[dx:d, -1]
-        # the posterior controller p(u_t | x_t)
-        Ruu_inv = solve_triangular(Ruu, np.eye(du), lower=False)
-        K[t], k[t] = -Ruu_inv @ Rux, Ruu_inv @ du_
-        Spi[t] = Ruu_inv @ Ruu_inv.T
-        # x_{t+1} | tau_t: F tau + c + L_q w with w | tau from the first block row
-        LqRi = Lq @ solve_triangular(Rww, eye_x, lower=False)
-        G[t, :, :dx] = F[:, :dx] - LqRi @ Rwx
-        G[t, :, dx:] = F[:, dx:] - LqRi @ Rwu
-        g[t] = c + LqRi @ dw
-        Sw[t] = LqRi @ LqRi.T
-        R, dvec = Rt[d:d + dx, d:d + dx], Rt[d:d + dx, -1]
-    # x_0: its prior and the message
+    Q = dlin.Omega + dfam.noise_cov
     prior = graph.initial.prior
-    W0, w0 = _whitened_rows(LinearGaussian(eye_x, np.zeros(dx), prior.cov), prior.mean, prior.cov, 0,
-                            "initial state")
-    R0 = np.linalg.qr(np.vstack([np.hstack([W0, w0[:, None]]), np.hstack([R, dvec[:, None]])]), mode="r")
-    R0_inv = solve_triangular(R0[:dx, :dx], eye_x, lower=False)
-    s, S = R0_inv @ R0[:dx, -1], R0_inv @ R0_inv.T
-    mean, cov = np.empty((T, d)), np.empty((T, d, d))
-    for t in range(T):
-        KS = K[t] @ S
-        mean[t, :dx], mean[t, dx:] = s, K[t] @ s + k[t]
-        cov[t, :dx, :dx], cov[t, dx:, :dx], cov[t, :dx, dx:] = S, KS, KS.T
-        cov[t, dx:, dx:] = KS @ K[t].T + Spi[t]
-        GC = G[t] @ cov[t]
-        s, S = G[t] @ mean[t] + g[t], symmetrize(GC @ G[t].T + Sw[t])
+    L0, info = lapack.dpotrf(prior.cov, lower=1, clean=1)
+    if info != 0:
+        raise _not_pd("initial state factor covariance", prior.cov, 0)
+    W0 = solve_triangular(L0, np.eye(dx), lower=True)
+    mean, cov, s, S, K, k, Spi, info = kernels.information_backward(
+        *_contiguous(dlin.H, dlin.b, Q, control.H, control.b, control.Omega, A, r, A_T, r_T, W0, W0 @ prior.mean))
+    if info > 0:
+        raise _not_pd("control prior factor covariance", control.Omega[info - 1], info - 1)
+    if info < 0:
+        raise NumericalError("the smoothed initial state is not determined (singular information)", time_step=0)
     _check_finite(("smoothed covariance", cov), ("smoothed mean", mean))
-    return Smoothed(mean, symmetrize(cov), Gaussian(s, S), _policy(K, k, symmetrize(Spi)))
+    return Smoothed(mean, cov, Gaussian(s, S), _policy(K, k, Spi))
 
 
 def _policy(K, k, Spi) -> LinearGaussianPolicy:

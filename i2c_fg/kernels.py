@@ -1,0 +1,607 @@
+"""Compiled (numba) kernels of the E-step: the small dense algebra of one time step, and whole sweeps.
+
+Every kernel is one step of :mod:`i2c_fg.estep` (the maths is written there) on float64 C-contiguous
+arrays; the Python sweep calls them step by step around the user's batched numpy functions, and the
+compiled sweep (:func:`forward_sweep`) composes the same kernels with numba-compiled model functions
+(the built-in tasks'), so a step has one implementation. Failures are reported by an ``info`` code
+(0: fine; k > 0: the k-th leading minor of a factorisation failed), never by an exception, so the
+caller names the step and the time step.
+
+Sizes are small (d = dx + du <= ~12), so Cholesky, triangular solves and the Householder QR are
+written as loops: below ~20 they beat a LAPACK call, whose dispatch alone costs a microsecond.
+
+Model functions passed to the compiled sweep have the signatures :data:`STAGE_SIGNATURE`
+f(x [N, dx], u [N, du]) -> [N, dy] and :data:`STATE_SIGNATURE` h(x [N, dx]) -> [N, dy] (numba
+first-class functions: one compiled sweep serves every model, and it is cached on disk).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numba as nb
+import numpy as np
+from numba import types
+from numba.core.registry import CPUDispatcher as Dispatcher
+
+#: Compiled model functions of (x, u): dynamics f(x, u) and stage features h(x, u).
+STAGE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1], types.float64[:, ::1])
+#: Compiled model functions of x alone: terminal features h_T(x).
+STATE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1])
+
+#: Cholesky pivots at or below this fraction of the largest diagonal entry make a dynamics noise
+#: square root fall back to the eigen-root (the rank tolerance of :func:`i2c_fg.gaussian.psd_root`).
+RANK_TOL = 1e-10
+
+_jit = nb.njit(cache=True, nogil=True)
+
+
+# --- dense building blocks ------------------------------------------------------------------------
+
+@_jit
+def cholesky(A):
+    """Lower Cholesky factor of a symmetric A [n, n] (its lower triangle is read): (L, info)."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # also catches NaN
+            return L, j + 1
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    return L, 0
+
+
+@_jit
+def solve_lower(L, B):
+    """L^-1 B for lower-triangular L [n, n], B [n, m]."""
+    n, m = B.shape
+    X = np.empty((n, m))
+    for c in range(m):
+        for i in range(n):
+            s = B[i, c]
+            for k in range(i):
+                s -= L[i, k] * X[k, c]
+            X[i, c] = s / L[i, i]
+    return X
+
+
+@_jit
+def solve_upper(R, B):
+    """R^-1 B for upper-triangular R [n, n], B [n, m]."""
+    n, m = B.shape
+    X = np.empty((n, m))
+    for c in range(m):
+        for i in range(n - 1, -1, -1):
+            s = B[i, c]
+            for k in range(i + 1, n):
+                s -= R[i, k] * X[k, c]
+            X[i, c] = s / R[i, i]
+    return X
+
+
+@_jit
+def cho_solve(L, B):
+    """S^-1 B from the lower Cholesky factor L of S."""
+    return solve_upper(np.ascontiguousarray(L.T), solve_lower(L, B))
+
+
+@_jit
+def qr_r(M):
+    """The upper-triangular factor R [ncol, ncol] of M [nrow, ncol], nrow >= ncol, by Householder reflections
+    (R = Q^T M; the signs of R's rows are whatever the reflections give)."""
+    A = M.copy()
+    nrow, ncol = A.shape
+    for j in range(min(nrow, ncol)):
+        norm = 0.0
+        for i in range(j, nrow):
+            norm += A[i, j] * A[i, j]
+        norm = math.sqrt(norm)
+        if norm == 0.0:
+            continue
+        alpha = -norm if A[j, j] >= 0.0 else norm
+        v0 = A[j, j] - alpha
+        # v = [v0, A[j+1:, j]], H = I - 2 v v^T / (v^T v); v^T v = 2 norm (norm + |A_jj|) = -2 alpha v0
+        vv = -2.0 * alpha * v0
+        if vv == 0.0:
+            continue
+        for c in range(j + 1, ncol):
+            s = v0 * A[j, c]
+            for i in range(j + 1, nrow):
+                s += A[i, j] * A[i, c]
+            s *= 2.0 / vv
+            A[j, c] -= s * v0
+            for i in range(j + 1, nrow):
+                A[i, c] -= s * A[i, j]
+        A[j, j] = alpha
+        for i in range(j + 1, nrow):
+            A[i, j] = 0.0
+    R = np.zeros((ncol, ncol))
+    for i in range(min(nrow, ncol)):
+        for c in range(i, ncol):
+            R[i, c] = A[i, c]
+    return R
+
+
+@_jit
+def noise_root(S):
+    """A square root L L^T = S of a PSD noise covariance [n, n]: Cholesky when every pivot is above
+    RANK_TOL x the largest diagonal entry, else the eigen-root with the directions at or below RANK_TOL
+    x the largest eigenvalue zeroed (zero for a zero S)."""
+    n = S.shape[0]
+    L, info = cholesky(S)
+    top = 0.0
+    for i in range(n):
+        top = max(top, S[i, i])
+    if info == 0:
+        small = L[0, 0] ** 2
+        for i in range(n):
+            small = min(small, L[i, i] ** 2)
+        if small > RANK_TOL * top:
+            return L
+    if top <= 0.0:
+        return np.zeros((n, n))
+    lam, V = np.linalg.eigh(0.5 * (S + S.T))
+    root = np.zeros((n, n))
+    cut = RANK_TOL * lam[n - 1]
+    for j in range(n):
+        if lam[j] > cut:
+            s = math.sqrt(lam[j])
+            for i in range(n):
+                root[i, j] = V[i, j] * s
+    return root
+
+
+@_jit
+def symmetrize(M):
+    return 0.5 * (M + M.T)
+
+
+# --- the forward steps ----------------------------------------------------------------------------
+
+@_jit
+def condition_on_prior(m, P, K, k, Sigma):
+    """tau = [x; u] from x ~ N(m, P), u = K x + k + N(0, Sigma): (mu [d], C [d, d])."""
+    dx, du = m.shape[0], k.shape[0]
+    d = dx + du
+    mu = np.empty(d)
+    C = np.empty((d, d))
+    KP = K @ P
+    mu[:dx] = m
+    mu[dx:] = K @ m + k
+    C[:dx, :dx] = P
+    C[dx:, :dx] = KP
+    C[:dx, dx:] = KP.T
+    C[dx:, dx:] = symmetrize(KP @ K.T + Sigma)
+    return mu, C
+
+
+@_jit
+def expert_gaussian(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten):
+    """The expert mixture's Gaussian at x's forward mean m (:meth:`i2c_fg.policy.ExpertPolicy.gaussian_at`):
+    p = exp(-|whiten (m - state_mean)|^2 / 2), (p K, p k + (1-p) mu_u, p S_cl + (1-p) S_ol + p (1-p) delta delta^T)."""
+    w = whiten @ (m - state_mean)
+    p = math.exp(-0.5 * np.dot(w, w))
+    delta = K @ m + k - mu_u
+    cov = p * S_cl + (1.0 - p) * S_ol + p * (1.0 - p) * np.outer(delta, delta)
+    return p * K, p * k + (1.0 - p) * mu_u, cov
+
+
+@_jit
+def sigma_points(m, P, xi):
+    """Points m + L xi_i [n, d] with P = L L^T (Cholesky): (points, info); info > 0: P is not positive
+    definite (the caller then takes an eigen-root)."""
+    L, info = cholesky(P)
+    return points_from_root(m, L, xi), info
+
+
+@_jit
+def points_from_root(m, L, xi):
+    """m + L xi_i for unit points xi [n, d]: [n, d]."""
+    return xi @ np.ascontiguousarray(L.T) + m
+
+
+@_jit
+def weighted_moments(X, Y, m, w_m, w_c):
+    """Moments of y from points X [n, d] (around m) and their images Y [n, dy], streamed point by point:
+    mu = sum w_m y_i, S = sum w_c (y_i - mu)(y_i - mu)^T, C = sum w_c (x_i - m)(y_i - mu)^T.
+    Returns (mu, S, C, finite): finite is False when Y has a non-finite entry."""
+    n, d = X.shape
+    dy = Y.shape[1]
+    mu = np.zeros(dy)
+    total = 0.0
+    for i in range(n):
+        for a in range(dy):
+            mu[a] += w_m[i] * Y[i, a]
+            total += Y[i, a]
+    S = np.zeros((dy, dy))
+    C = np.zeros((d, dy))
+    e = np.empty(dy)
+    for i in range(n):
+        w = w_c[i]
+        for a in range(dy):
+            e[a] = Y[i, a] - mu[a]
+        for a in range(dy):
+            we = w * e[a]
+            for b in range(a, dy):
+                S[a, b] += we * e[b]
+        for a in range(d):
+            wx = w * (X[i, a] - m[a])
+            for b in range(dy):
+                C[a, b] += wx * e[b]
+    for a in range(dy):
+        for b in range(a):
+            S[a, b] = S[b, a]
+    return mu, S, C, math.isfinite(total)
+
+
+@_jit
+def affine_moments(H, b, Omega, mu, C):
+    """Exact moments of y = H v + b + N(0, Omega) under N(mu, C): (mu_y, S_y, C_vy)."""
+    CH = C @ H.T
+    return H @ mu + b, symmetrize(H @ CH + Omega), CH
+
+
+@_jit
+def condition_on_measurement(mu, C, mu_y, S_y, C_vy, target, R):
+    """Kalman update on target = g(v) + N(0, R): (mu', C', innovation v, chol(S_y + R), info)."""
+    L, info = cholesky(S_y + R)
+    v = target - mu_y
+    if info != 0:
+        return mu, C, v, L, info
+    SiCT = cho_solve(L, np.ascontiguousarray(C_vy.T))  # S^-1 C_vy^T
+    return mu + SiCT.T @ v, symmetrize(C - C_vy @ SiCT), v, L, 0
+
+
+@_jit
+def state_cross(C, P_x, C_xy):
+    """Cov(tau, y) = C_tau,x P_x^-1 C_x,y for a measurement of x while the belief is over tau: (cross, info)."""
+    dx = P_x.shape[0]
+    L, info = cholesky(P_x)
+    if info != 0:
+        return np.zeros((C.shape[0], C_xy.shape[1])), info
+    return np.ascontiguousarray(C[:, :dx]) @ cho_solve(L, C_xy), 0
+
+
+@_jit
+def predict(mu_y, S_y, C_vy, Q):
+    """x' = g(tau) + N(0, Q): (m', P', Cov(x', tau), info of chol(P'))."""
+    P = symmetrize(S_y + Q)
+    info = cholesky(P)[1]
+    return mu_y.copy(), P, np.ascontiguousarray(C_vy.T), info
+
+
+@_jit
+def innovation_log_density(v, L):
+    """log N(v; 0, L L^T)."""
+    w = np.ascontiguousarray(solve_lower(L, v.reshape(-1, 1))[:, 0])
+    logdet = 0.0
+    for i in range(L.shape[0]):
+        logdet += math.log(L[i, i])
+    return -0.5 * (np.dot(w, w) + 2.0 * logdet + v.shape[0] * math.log(2.0 * math.pi))
+
+
+@_jit
+def linear_from_moments(mu_y, S_y, C_xy, m, P):
+    """Statistical linearisations H = C_xy^T P^-1, b = mu_y - H m, Omega = S_y - H C_xy over a stack
+    [S, ...]: (H [S, dy, dx], b [S, dy], Omega [S, dy, dy], info) with info = 1 + the first step whose
+    P is not positive definite (0: none)."""
+    S, dy, dx = mu_y.shape[0], mu_y.shape[1], m.shape[1]
+    H = np.empty((S, dy, dx))
+    b = np.empty((S, dy))
+    Omega = np.empty((S, dy, dy))
+    for s in range(S):
+        L, info = cholesky(P[s])
+        if info != 0:
+            return H, b, Omega, s + 1
+        Hs = np.ascontiguousarray(cho_solve(L, C_xy[s]).T)
+        H[s] = Hs
+        b[s] = mu_y[s] - Hs @ m[s]
+        Omega[s] = symmetrize(S_y[s] - Hs @ C_xy[s])
+    return H, b, Omega, 0
+
+
+# --- the square-root information backward pass ----------------------------------------------------
+
+@_jit
+def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
+    """The backward elimination and forward marginals of :func:`i2c_fg.estep.information_smoother`.
+
+    F [T, dx, d], c [T, dx], Q [T, dx, dx] (Omega + Sigma_eta): the dynamics' linear forms; Kp [T, du, dx],
+    kp [T, du], Sp [T, du, du]: the control prior's; A [T, rows, d], r [T, rows]: the whitened measurement
+    rows of each step over tau_t (zero rows pad); A_T [rows_T, dx], r_T: those of x_T; W0, w0: x_0's prior
+    whitened (W0 = chol(P_0)^-1, w0 = W0 m_0).
+    Returns (mean [T, d], cov [T, d, d], terminal mean, terminal cov, K, k, Sigma_pi, info); info =
+    1 + the step whose control prior covariance is not positive definite, or -1 when x_0's posterior
+    factor is singular (0: fine).
+    """
+    T, dx, d = F.shape
+    du = d - dx
+    ncol = dx + d + 1
+    rows = A.shape[1]
+    K = np.empty((T, du, dx))
+    k = np.empty((T, du))
+    Spi = np.empty((T, du, du))
+    G = np.empty((T, dx, d))
+    g = np.empty((T, dx))
+    Sw = np.empty((T, dx, dx))
+    R = A_T.copy()
+    dv = r_T.copy()
+    for t in range(T - 1, -1, -1):
+        Lq = noise_root(Q[t])
+        Lp, info = cholesky(Sp[t])
+        if info != 0:
+            return (np.empty((T, d)), np.empty((T, d, d)), np.empty(dx), np.empty((dx, dx)), K, k, Spi, t + 1)
+        nm = R.shape[0]
+        nrow = max(nm + dx + du + rows, ncol)
+        M = np.zeros((nrow, ncol))
+        Ft = F[t]
+        if nm > 0:  # [R' L_q, R' F_u, R' F_x | d' - R' c]
+            RF = R @ Ft
+            M[:nm, :dx] = R @ Lq
+            M[:nm, dx:d] = RF[:, dx:]
+            M[:nm, d:d + dx] = RF[:, :dx]
+            M[:nm, ncol - 1] = dv - R @ c[t]
+        for i in range(dx):  # w's prior
+            M[nm + i, i] = 1.0
+        # the control prior: W_pi u - W_pi K x = W_pi k
+        Wpi = solve_lower(Lp, np.eye(du))
+        o = nm + dx
+        M[o:o + du, dx:d] = Wpi
+        M[o:o + du, d:d + dx] = -Wpi @ Kp[t]
+        M[o:o + du, ncol - 1] = Wpi @ kp[t]
+        o += du
+        At = A[t]
+        M[o:o + rows, dx:d] = At[:, dx:]
+        M[o:o + rows, d:d + dx] = At[:, :dx]
+        M[o:o + rows, ncol - 1] = r[t]
+        Rt = qr_r(M)
+        Rww = np.ascontiguousarray(Rt[:dx, :dx])
+        Rwu = np.ascontiguousarray(Rt[:dx, dx:d])
+        Rwx = np.ascontiguousarray(Rt[:dx, d:d + dx])
+        dw = np.ascontiguousarray(Rt[:dx, ncol - 1])
+        Ruu = np.ascontiguousarray(Rt[dx:d, dx:d])
+        Rux = np.ascontiguousarray(Rt[dx:d, d:d + dx])
+        du_ = np.ascontiguousarray(Rt[dx:d, ncol - 1])
+        # the posterior controller p(u_t | x_t)
+        Ruu_inv = solve_upper(Ruu, np.eye(du))
+        K[t] = -Ruu_inv @ Rux
+        k[t] = Ruu_inv @ du_
+        Spi[t] = symmetrize(Ruu_inv @ Ruu_inv.T)
+        # x_{t+1} | tau_t: F tau + c + L_q w with w | tau from the first block row
+        LqRi = Lq @ solve_upper(Rww, np.eye(dx))
+        G[t, :, :dx] = np.ascontiguousarray(Ft[:, :dx]) - LqRi @ Rwx
+        G[t, :, dx:] = np.ascontiguousarray(Ft[:, dx:]) - LqRi @ Rwu
+        g[t] = c[t] + LqRi @ dw
+        Sw[t] = LqRi @ np.ascontiguousarray(LqRi.T)
+        R = np.ascontiguousarray(Rt[d:d + dx, d:d + dx])
+        dv = np.ascontiguousarray(Rt[d:d + dx, ncol - 1])
+    # x_0: its prior and the message
+    M0 = np.zeros((max(2 * dx, dx + 1), dx + 1))
+    M0[:dx, :dx] = W0
+    M0[:dx, dx] = w0
+    M0[dx:2 * dx, :dx] = R
+    M0[dx:2 * dx, dx] = dv
+    R0 = qr_r(M0)
+    for i in range(dx):
+        if R0[i, i] == 0.0:
+            return (np.empty((T, d)), np.empty((T, d, d)), np.empty(dx), np.empty((dx, dx)), K, k, Spi, -1)
+    R0_inv = solve_upper(np.ascontiguousarray(R0[:dx, :dx]), np.eye(dx))
+    s = R0_inv @ np.ascontiguousarray(R0[:dx, dx])
+    S = symmetrize(R0_inv @ R0_inv.T)
+    mean = np.empty((T, d))
+    cov = np.empty((T, d, d))
+    for t in range(T):
+        KS = K[t] @ S
+        mean[t, :dx] = s
+        mean[t, dx:] = K[t] @ s + k[t]
+        cov[t, :dx, :dx] = S
+        cov[t, dx:, :dx] = KS
+        cov[t, :dx, dx:] = KS.T
+        cov[t, dx:, dx:] = symmetrize(KS @ K[t].T + Spi[t])
+        Gt = G[t]
+        s = Gt @ mean[t] + g[t]
+        S = symmetrize(Gt @ cov[t] @ np.ascontiguousarray(Gt.T) + Sw[t])
+    return mean, cov, s, S, K, k, Spi, 0
+
+
+# --- the compiled forward sweep -------------------------------------------------------------------
+
+@_jit
+def _no_stage_function(x, u):
+    return np.empty((x.shape[0], 0))
+
+
+@_jit
+def _no_state_function(x):
+    return np.empty((x.shape[0], 0))
+
+
+def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
+                   expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
+                   E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
+                   dyn_affine, stage_affine, term_affine):
+    """The forward sweep of :func:`i2c_fg.estep.forward` for the standard graph: x_0's prior; the control
+    prior (expert mixture when ``expert``, else the affine (Kc, kc, Sc)); the stage cost
+    y*_t = E_t h(x, u) + N(0, I / alpha) (E_t tau when ``stage_affine``; skipped when E has no rows); the
+    dynamics f(x, clip(u, low, high)) + N(0, Q_t) (F_t tau + c_t when ``dyn_affine``); the terminal cost
+    y*_T = E_T h_T(x_T) (E_T x_T when ``term_affine``; skipped without rows). xi, w_m, w_c: the backend's
+    rule in d = dx + du; xi_x, w_m_x, w_c_x: in dx (terminal cost).
+
+    Returns the Forward fields, the records for the linearisation (the control prior's forms; the
+    stage, dynamics and terminal moments), the log-likelihood of the innovations and (status, time step):
+    status 0 fine, 1 non-finite dynamics output, 2 non-finite cost output, 3 lost definiteness of a cost
+    innovation covariance, 4 of the predicted state covariance, 5 of a belief covariance.
+    """
+    T, dx, _ = Q.shape
+    du = kc.shape[1]
+    d = dx + du
+    r = E.shape[1]
+    rT = E_T.shape[0]
+    prior_mean = np.empty((T, d))
+    prior_cov = np.empty((T, d, d))
+    filt_mean = np.empty((T, d))
+    filt_cov = np.empty((T, d, d))
+    pred_mean = np.empty((T + 1, dx))
+    pred_cov = np.empty((T + 1, dx, dx))
+    cross = np.empty((T, dx, d))
+    lin_K = np.empty((T, du, dx))
+    lin_k = np.empty((T, du))
+    lin_S = np.empty((T, du, du))
+    st_mu = np.empty((T, r))
+    st_S = np.empty((T, r, r))
+    st_C = np.empty((T, d, r))
+    dyn_mu = np.empty((T, dx))
+    dyn_S = np.empty((T, dx, dx))
+    dyn_C = np.empty((T, d, dx))
+    tm_mu = np.empty((1, rT))
+    tm_S = np.empty((1, rT, rT))
+    tm_C = np.empty((1, dx, rT))
+    noise_y = np.eye(r) / alpha
+    zero_r = np.zeros(r)
+    zero_rr = np.zeros((r, r))
+    log_lik = 0.0
+    mu = m0.copy()
+    C = P0.copy()
+    for t in range(T):
+        pred_mean[t] = mu
+        pred_cov[t] = C
+        if expert:
+            K, k, S = expert_gaussian(mu, Kc[t], kc[t], Sc[t], mu_ol[t], S_ol[t], state_mean[t], whiten[t])
+        else:
+            K, k, S = Kc[t].copy(), kc[t].copy(), Sc[t].copy()
+        lin_K[t] = K
+        lin_k[t] = k
+        lin_S[t] = S
+        mu, C = condition_on_prior(mu, C, K, k, S)
+        prior_mean[t] = mu
+        prior_cov[t] = C
+        if r > 0 and condition:
+            if stage_affine:
+                mu_y, S_y, C_vy = affine_moments(E[t], zero_r, zero_rr, mu, C)
+            else:
+                X, info = sigma_points(mu, C, xi)
+                if info != 0:
+                    return _failed(5, t)
+                Y = np.ascontiguousarray(h(np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
+                                         @ np.ascontiguousarray(E[t].T))
+                mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
+                if not finite:
+                    return _failed(2, t)
+                st_mu[t] = mu_y
+                st_S[t] = S_y
+                st_C[t] = C_vy
+            mu, C, v, L, info = condition_on_measurement(mu, C, mu_y, S_y, C_vy, y_star[t], noise_y)
+            if info != 0:
+                return _failed(3, t)
+            log_lik += innovation_log_density(v, L)
+        filt_mean[t] = mu
+        filt_cov[t] = C
+        if dyn_affine:
+            mu_y, S_y, C_vy = affine_moments(F[t], c[t], np.zeros((dx, dx)), mu, C)
+        else:
+            X, info = sigma_points(mu, C, xi)
+            if info != 0:
+                return _failed(5, t)
+            U = np.ascontiguousarray(X[:, dx:])
+            for i in range(U.shape[0]):
+                for j in range(du):
+                    U[i, j] = min(max(U[i, j], low[j]), high[j])
+            Y = f(np.ascontiguousarray(X[:, :dx]), U)
+            mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
+            if not finite:
+                return _failed(1, t)
+            dyn_mu[t] = mu_y
+            dyn_S[t] = S_y
+            dyn_C[t] = C_vy
+        mu, C, cross_t, info = predict(mu_y, S_y, C_vy, Q[t])
+        cross[t] = cross_t
+        if info != 0:
+            return _failed(4, t + 1)
+    pred_mean[T] = mu
+    pred_cov[T] = C
+    if rT > 0 and condition:
+        if term_affine:
+            mu_y, S_y, C_vy = affine_moments(E_T, np.zeros(rT), np.zeros((rT, rT)), mu, C)
+        else:
+            X, info = sigma_points(mu, C, xi_x)
+            if info != 0:
+                return _failed(5, T)
+            Y = np.ascontiguousarray(h_T(X) @ np.ascontiguousarray(E_T.T))
+            mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m_x, w_c_x)
+            if not finite:
+                return _failed(2, T)
+            tm_mu[0] = mu_y
+            tm_S[0] = S_y
+            tm_C[0] = C_vy
+        mu, C, v, L, info = condition_on_measurement(mu, C, mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha)
+        if info != 0:
+            return _failed(3, T)
+        log_lik += innovation_log_density(v, L)
+    return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C),
+            (lin_K, lin_k, lin_S, st_mu, st_S, st_C, dyn_mu, dyn_S, dyn_C, tm_mu, tm_S, tm_C),
+            log_lik, 0, 0)
+
+
+@_jit
+def _failed(status, t):
+    e1 = np.empty((0,))
+    e2 = np.empty((0, 0))
+    e3 = np.empty((0, 0, 0))
+    return ((e2, e3, e2, e3, e2, e3, e3, e1, e2), (e3, e2, e3, e2, e3, e3, e2, e3, e3, e2, e3, e3), 0.0,
+            status, t)
+
+
+def _sweep_signature():
+    a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
+    f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
+    b, x = types.boolean, types.float64
+    return (f, f, g, a1, a2, a3, a3, a2, a1, a1,
+            b, a3, a2, a3, a2, a3, a2, a3,
+            a3, a2, a2, a1, x, a2, a1, a1, a2, a1, a1, b,
+            b, b, b)
+
+
+@functools.cache
+def _compiled_sweep():
+    """The compiled sweep, built on first use (one signature for every model: functions are numba
+    first-class function values), cached on disk."""
+    as_stage_function(_no_stage_function)
+    as_state_function(_no_state_function)
+    return nb.njit(_sweep_signature(), cache=True, nogil=True)(_forward_sweep)
+
+
+def as_stage_function(fn):
+    """A numba-compiled f(x, u) with :data:`STAGE_SIGNATURE` compiled (ValueError for anything else)."""
+    return _as_function(fn, STAGE_SIGNATURE, "f(x, u)")
+
+
+def as_state_function(fn):
+    """A numba-compiled h(x) with :data:`STATE_SIGNATURE` compiled (ValueError for anything else)."""
+    return _as_function(fn, STATE_SIGNATURE, "h(x)")
+
+
+def _as_function(fn, signature, what):
+    if not isinstance(fn, Dispatcher):
+        raise ValueError(f"a compiled {what} must be a numba.njit function, got {type(fn).__name__}")
+    fn.compile(signature.args)
+    return fn
+
+
+def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
+                      E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition):
+    """Run the compiled sweep; f, h, h_T are compiled model functions, or None for an affine (or absent)
+    family (see :func:`_forward_sweep` for the arguments and results)."""
+    return _compiled_sweep()(
+        _no_stage_function if f is None else f, _no_stage_function if h is None else h,
+        _no_state_function if h_T is None else h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol,
+        state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
+        f is None, h is None, h_T is None)
