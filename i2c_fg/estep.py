@@ -288,7 +288,8 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
     # per nonlinear family: its moments and input beliefs at each step, linearised in one batch afterwards
     records: dict[int, list] = {i: [] for i, f in enumerate(graph.factors) if f.affine is None}
     stacked = {i: _contiguous(*f.affine) for i, f in enumerate(graph.factors) if f.affine is not None}
-    rules = {} if backend is None else {n: backend.rule(n) for n in (dx, d)}
+    rules = {} if backend is None else {n: rule if rule is None else _contiguous(*rule)
+                                        for n in (dx, d) for rule in (backend.rule(n),)}
     control = {i: _control_arrays(f) for i, f in enumerate(graph.factors) if f.kind == "control"}
     noises = {i: _contiguous(f.noise(f.steps[0], alpha))[0] for i, f in enumerate(graph.factors)
               if f.kind == "measurement"}  # the cost's I / alpha is the same at every step

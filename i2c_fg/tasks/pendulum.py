@@ -38,6 +38,7 @@ Example::
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
 from ..gaussian import Gaussian
@@ -47,23 +48,35 @@ from ..problem import FunctionDynamics, QuadraticCost, Settings, Task
 G, MASS, LENGTH, DAMPING, DT, U_MAX = 9.80665, 1.0, 1.0, 0.01, 0.05, 2.0
 
 
+@nb.njit(cache=True)
 def dynamics(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Batched one step: x [N, 2], u [N, 1] -> [N, 2]."""
-    theta, thetadot = x[:, 0], x[:, 1]
-    torque = np.clip(u[:, 0], -U_MAX, U_MAX)
-    thetaddot = 1.5 * G / LENGTH * np.sin(theta) - DAMPING * thetadot + 3.0 * torque / (MASS * LENGTH**2)
-    thetadot_next = thetadot + DT * thetaddot
-    return np.stack([theta + DT * thetadot_next, thetadot_next], axis=1)
+    """Batched one step: x [N, 2], u [N, 1] -> [N, 2] (numba-compiled; callable from numpy)."""
+    out = np.empty((x.shape[0], 2))
+    for i in range(x.shape[0]):
+        torque = min(max(u[i, 0], -U_MAX), U_MAX)
+        thetaddot = 1.5 * G / LENGTH * np.sin(x[i, 0]) - DAMPING * x[i, 1] + 3.0 * torque / (MASS * LENGTH**2)
+        thetadot_next = x[i, 1] + DT * thetaddot
+        out[i, 0] = x[i, 0] + DT * thetadot_next
+        out[i, 1] = thetadot_next
+    return out
 
 
+@nb.njit(cache=True)
 def features(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """z = [sin theta, cos theta, thetadot, u]: [N, 4]."""
-    return np.stack([np.sin(x[:, 0]), np.cos(x[:, 0]), x[:, 1], u[:, 0]], axis=1)
+    """z = [sin theta, cos theta, thetadot, u]: [N, 4] (numba-compiled)."""
+    out = np.empty((x.shape[0], 4))
+    for i in range(x.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = np.sin(x[i, 0]), np.cos(x[i, 0]), x[i, 1], u[i, 0]
+    return out
 
 
+@nb.njit(cache=True)
 def terminal_features(x: np.ndarray) -> np.ndarray:
-    """z_T = [sin theta, cos theta, thetadot]: [N, 3]."""
-    return np.stack([np.sin(x[:, 0]), np.cos(x[:, 0]), x[:, 1]], axis=1)
+    """z_T = [sin theta, cos theta, thetadot]: [N, 3] (numba-compiled)."""
+    out = np.empty((x.shape[0], 3))
+    for i in range(x.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = np.sin(x[i, 0]), np.cos(x[i, 0]), x[i, 1]
+    return out
 
 
 def make(horizon: int = 100, seed: int = 0, noise: float = 1e-5) -> Task:

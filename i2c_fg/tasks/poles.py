@@ -22,7 +22,9 @@ does (velocity first, then position with the new velocity), or with RK4.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
+import numba as nb
 import numpy as np
 
 
@@ -128,27 +130,23 @@ class PoleChainParams:
         """One control step for a batch: x [N, 2(n+1)] = [q, qdot], u [N, 1] -> [N, 2(n+1)].
 
         "euler": semi-implicit Euler at dt / substeps (PyBullet's scheme); "rk4": classic RK4 per substep.
+        Compiled (:func:`chain_step`); :meth:`accelerations` is the same closed form in numpy.
         """
-        k = self.poles + 1
-        q, qd = x[:, :k].copy(), x[:, k:].copy()
-        force = self.force(u)
-        h = self.dt / self.substeps
-        for _ in range(self.substeps):
-            if integrator == "euler":
-                qd = qd + h * self.accelerations(q, qd, force)
-                q = q + h * qd
-            elif integrator == "rk4":
-                def deriv(q_, qd_):
-                    return qd_, self.accelerations(q_, qd_, force)
-                k1 = deriv(q, qd)
-                k2 = deriv(q + 0.5 * h * k1[0], qd + 0.5 * h * k1[1])
-                k3 = deriv(q + 0.5 * h * k2[0], qd + 0.5 * h * k2[1])
-                k4 = deriv(q + h * k3[0], qd + h * k3[1])
-                q = q + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-                qd = qd + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-            else:
-                raise ValueError(f"integrator must be 'euler' or 'rk4', got {integrator!r}")
-        return np.concatenate([q, qd], axis=1)
+        if integrator not in ("euler", "rk4"):
+            raise ValueError(f"integrator must be 'euler' or 'rk4', got {integrator!r}")
+        a, b = self._ab
+        return chain_step(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(u, dtype=np.float64),
+                          a, b, self._total_mass, self.gravity, self.gear, self.force_limit,
+                          self.dt / self.substeps, self.substeps, integrator == "rk4")
+
+    def compiled_step(self, integrator: str = "euler"):
+        """:meth:`step` as a numba function f(x [N, dx], u [N, 1]) -> [N, dx] with these parameters as
+        constants (for the compiled E-step sweep; cached per parameters and integrator)."""
+        if integrator not in ("euler", "rk4"):
+            raise ValueError(f"integrator must be 'euler' or 'rk4', got {integrator!r}")
+        a, b = self._ab
+        return _compiled_step(tuple(a), tuple(map(tuple, b)), self._total_mass, self.gravity, self.gear,
+                              self.force_limit, self.dt / self.substeps, self.substeps, integrator == "rk4")
 
     # ---- the URDF ----------------------------------------------------------------------------
     def urdf(self) -> str:
@@ -192,3 +190,115 @@ class PoleChainParams:
         q[1:] = np.cumsum(q[1:])
         qd[1:] = np.cumsum(qd[1:])
         return np.concatenate([q, qd])
+
+
+# ---- the compiled closed form -------------------------------------------------------------------
+
+@nb.njit(cache=True)
+def _accelerations(q, qd, force, a, b, total_mass, gravity):
+    """qddot of one state (q, qdot [n+1]) under cart force ``force``: M(q) qddot = tau - h - G by Cholesky."""
+    n = a.shape[0]
+    k = n + 1
+    M = np.empty((k, k))
+    rhs = np.empty(k)
+    M[0, 0] = total_mass
+    rhs[0] = force
+    for i in range(n):
+        ci, si = np.cos(q[1 + i]), np.sin(q[1 + i])
+        M[0, 1 + i] = M[1 + i, 0] = a[i] * ci
+        rhs[0] += a[i] * si * qd[1 + i] ** 2
+        s = 0.0
+        for j in range(n):
+            M[1 + i, 1 + j] = b[i, j] * np.cos(q[1 + i] - q[1 + j])
+            s += b[i, j] * np.sin(q[1 + i] - q[1 + j]) * qd[1 + j] ** 2
+        rhs[1 + i] = -s + a[i] * gravity * si
+    for j in range(k):  # Cholesky in place (M is symmetric positive definite)
+        for p in range(j):
+            M[j, j] -= M[j, p] ** 2
+        M[j, j] = np.sqrt(M[j, j])
+        for i in range(j + 1, k):
+            for p in range(j):
+                M[i, j] -= M[i, p] * M[j, p]
+            M[i, j] /= M[j, j]
+    for i in range(k):
+        for p in range(i):
+            rhs[i] -= M[i, p] * rhs[p]
+        rhs[i] /= M[i, i]
+    for i in range(k - 1, -1, -1):
+        for p in range(i + 1, k):
+            rhs[i] -= M[p, i] * rhs[p]
+        rhs[i] /= M[i, i]
+    return rhs
+
+
+@nb.njit(cache=True)
+def chain_step(x, u, a, b, total_mass, gravity, gear, force_limit, h, substeps, rk4):
+    """:meth:`PoleChainParams.step` for a batch x [N, 2(n+1)], u [N, 1] at substep h (compiled)."""
+    N, dx = x.shape
+    k = dx // 2
+    out = np.empty((N, dx))
+    for s in range(N):
+        force = gear * min(max(u[s, 0], -force_limit), force_limit)
+        q, qd = x[s, :k].copy(), x[s, k:].copy()
+        for _ in range(substeps):
+            if not rk4:
+                qd = qd + h * _accelerations(q, qd, force, a, b, total_mass, gravity)
+                q = q + h * qd
+            else:
+                a1 = _accelerations(q, qd, force, a, b, total_mass, gravity)
+                q2, qd2 = q + 0.5 * h * qd, qd + 0.5 * h * a1
+                a2 = _accelerations(q2, qd2, force, a, b, total_mass, gravity)
+                q3, qd3 = q + 0.5 * h * qd2, qd + 0.5 * h * a2
+                a3 = _accelerations(q3, qd3, force, a, b, total_mass, gravity)
+                q4, qd4 = q + h * qd3, qd + h * a3
+                a4 = _accelerations(q4, qd4, force, a, b, total_mass, gravity)
+                q = q + h / 6 * (qd + 2 * qd2 + 2 * qd3 + qd4)
+                qd = qd + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+        out[s, :k] = q
+        out[s, k:] = qd
+    return out
+
+
+@cache
+def _compiled_step(a, b, total_mass, gravity, gear, force_limit, h, substeps, rk4):
+    a_, b_ = np.array(a), np.array(b)
+
+    @nb.njit(cache=True)
+    def step(x, u):
+        return chain_step(x, u, a_, b_, total_mass, gravity, gear, force_limit, h, substeps, rk4)
+
+    return step
+
+
+@nb.njit(cache=True)
+def chain_features(x, u):
+    """The cart-pole chains' cost features z = [x, (sin theta_i, cos theta_i)_i, qdot, u]: x [N, 2(n+1)],
+    u [N, 1] -> [N, 3n + 3] (the cart-pole's and the double cart-pole's ``features``, compiled)."""
+    N, dx = x.shape
+    n = dx // 2 - 1
+    out = np.empty((N, 3 * n + 3))
+    for s in range(N):
+        out[s, 0] = x[s, 0]
+        for i in range(n):
+            out[s, 1 + 2 * i] = np.sin(x[s, 1 + i])
+            out[s, 2 + 2 * i] = np.cos(x[s, 1 + i])
+        for j in range(n + 1):
+            out[s, 1 + 2 * n + j] = x[s, n + 1 + j]
+        out[s, 3 * n + 2] = u[s, 0]
+    return out
+
+
+@nb.njit(cache=True)
+def chain_terminal_features(x):
+    """z_T = [x, (sin theta_i, cos theta_i)_i, qdot]: [N, 3n + 2] (compiled)."""
+    N, dx = x.shape
+    n = dx // 2 - 1
+    out = np.empty((N, 3 * n + 2))
+    for s in range(N):
+        out[s, 0] = x[s, 0]
+        for i in range(n):
+            out[s, 1 + 2 * i] = np.sin(x[s, 1 + i])
+            out[s, 2 + 2 * i] = np.cos(x[s, 1 + i])
+        for j in range(n + 1):
+            out[s, 1 + 2 * n + j] = x[s, n + 1 + j]
+    return out
