@@ -726,9 +726,30 @@ def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float)
             mean, cov = smoothed.mean[steps[stage]], smoothed.cov[steps[stage]]
             if family.on_state:
                 mean, cov = mean[:, :dx], cov[:, :dx, :dx]
-            expected[steps[stage]] += family.expected_cost(mean, cov, backend)
+            expected[steps[stage]] += _expected_cost(family, steps[stage], mean, cov, backend)
         if (~stage).any():
-            expected[T] += family.expected_cost(smoothed.terminal.mean[None], smoothed.terminal.cov[None],
-                                                backend)[0]
+            expected[T] += _expected_cost(family, steps[~stage], smoothed.terminal.mean[None],
+                                          smoothed.terminal.cov[None], backend)[0]
     return Posterior(smoothed.mean, smoothed.cov, smoothed.terminal, expected, log_lik, graph.cost_rank,
                      smoothed.controller)
+
+
+#: Above this many points x dimensions over a cost family's steps, its expected cost is streamed step by
+#: step through the compiled moments (memory O(points x d)) instead of one batched call of h.
+STREAM_BUDGET = 1 << 22
+
+
+def _expected_cost(family, steps, mean: np.ndarray, cov: np.ndarray, backend) -> np.ndarray:
+    """E_q[C_t] = |y*_t - mu_t|^2 + tr S_t of a cost family at its steps under N(mean_i, cov_i)."""
+    rule = None if backend is None or family.affine is not None else backend.rule(mean.shape[1])
+    if rule is None or len(steps) * rule[0].size <= STREAM_BUDGET:
+        return family.expected_cost(mean, cov, backend)
+    rule = _contiguous(*rule)
+    out = np.empty(len(steps))
+    for i, t in enumerate(steps):
+        m, P = _contiguous(mean[i], cov[i])
+        mu_y, S_y, _ = _point_moments(family.function(int(t)), m, P, rule, family.measurement.rows, family.name,
+                                      int(t))
+        e = family.target(int(t)) - mu_y
+        out[i] = e @ e + np.trace(S_y)
+    return out

@@ -71,31 +71,20 @@ def batched_sqrt_cov(P: np.ndarray) -> np.ndarray:
         return np.stack([sqrt_cov(p) for p in P])
 
 
-#: Points x dimensions held at once by :func:`expected_squared_distance` (its steps are streamed in
-#: chunks of this size, so memory stays O(points x d) however long the horizon).
-STREAM_BUDGET = 1 << 21
-
-
 def expected_squared_distance(g_all: Callable[[np.ndarray], np.ndarray], target: np.ndarray, M: np.ndarray,
                               P: np.ndarray, xi: np.ndarray, w_m: np.ndarray, w_c: np.ndarray) -> np.ndarray:
-    """E ||target_t - g_t(x)||^2 under x ~ N(M_t, P_t) for all t, = ||target_t - mu_t||^2 + tr S_t.
+    """E ||target_t - g_t(x)||^2 under x ~ N(M_t, P_t) for all t at once, = ||target_t - mu_t||^2 + tr S_t.
 
-    g_all maps points [S, n, d] to [S, n, dy] for S steps in one call (called once per chunk of steps
-    of at most STREAM_BUDGET points x dimensions); target [T, dy]; M [T, d]; P [T, d, d].
+    g_all maps points [T, n, d] to [T, n, dy] in one call; target [T, dy]; M [T, d]; P [T, d, d].
+    Holds [T, n, d] points at once: for large rules stream the steps instead (the E-step does).
     """
-    T = M.shape[0]
-    n, d = xi.shape
-    chunk = max(1, STREAM_BUDGET // max(1, n * d))
-    out = np.empty(T)
-    for lo in range(0, T, chunk):
-        hi = min(T, lo + chunk)
-        X = M[lo:hi, None, :] + xi @ np.swapaxes(batched_sqrt_cov(P[lo:hi]), 1, 2)
-        Y = np.asarray(g_all(X), dtype=np.float64)
-        if not math.isfinite(float(Y.sum())):
-            bad = int(np.argmin(np.isfinite(Y).all(axis=(1, 2))))
-            raise NumericalError("function returned non-finite values at the smoothed belief", time_step=lo + bad)
-        mu = np.einsum("n,tny->ty", w_m, Y)
-        Y -= mu[:, None, :]
-        e = target[lo:hi] - mu
-        out[lo:hi] = np.einsum("ty,ty->t", e, e) + np.einsum("tny,tny->t", Y * w_c[:, None], Y)
-    return out
+    X = M[:, None, :] + xi @ np.swapaxes(batched_sqrt_cov(P), 1, 2)
+    Y = np.asarray(g_all(X), dtype=np.float64)
+    del X
+    if not math.isfinite(float(Y.sum())):
+        bad = int(np.argmin(np.isfinite(Y).all(axis=(1, 2))))
+        raise NumericalError("function returned non-finite values at the smoothed belief", time_step=bad)
+    mu = np.einsum("n,tny->ty", w_m, Y)
+    Y -= mu[:, None, :]
+    e = target - mu
+    return np.einsum("ty,ty->t", e, e) + np.einsum("n,tny,tny->t", w_c, Y, Y)

@@ -1,0 +1,180 @@
+"""E-step speed: per EM iteration against the dynamics floor, Gauss-Hermite(4) memory, the linear E-step.
+
+For each task (pendulum T = 100, cart-pole T = 500, double cart-pole T = 250) and backend: the median
+wall time of an EM iteration (the solver's own history) with the task's dynamics and cost features as
+plain batched numpy callables (the user's case: the sweep steps in Python around them) and with the
+compiled (numba) model functions (the whole sweep compiled); the dynamics floor, T calls of the numpy
+f on the backend's points; and their ratio. Beside them, as the recorded reference, the research
+code's figures (the authors' public code JoeMWatson/input-inference-for-control, which is not part
+of this project: measured side by side with i2c_fg on this machine class on 2026-12-14, one BLAS
+thread, 44.7 / 254 / 186 ms per cubature iteration). Then Gauss-Hermite(4) on the double cart-pole
+(16,384 points per step) with its peak traced memory, the linear E-step per time step at dx = 4,
+du = 2, T = 1000, and the first-call compile time (empty numba cache vs. loaded from it).
+
+    python benchmarks/speed.py [--iterations N] [--skip-gh]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+import i2c_fg as i2c
+from i2c_fg import kernels
+from i2c_fg.estep import estep
+from i2c_fg.tasks import cartpole, double_cartpole, pendulum, poles
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from conftest import to_graph  # noqa: E402
+from reference import random_problem  # noqa: E402
+
+#: Research code ms per cubature EM iteration, recorded side by side (see the docstring).
+RESEARCH_MS = {"pendulum": 44.7, "cartpole": 254.0, "double_cartpole": 186.0}
+TASKS = ("pendulum", "cartpole", "double_cartpole")
+
+
+def numpy_model(name: str):
+    """The task's numpy dynamics and features (the user's case)."""
+    if name == "pendulum":
+        def f(x, u):
+            theta, thetadot = x[:, 0], x[:, 1]
+            torque = np.clip(u[:, 0], -pendulum.U_MAX, pendulum.U_MAX)
+            acc = (1.5 * pendulum.G / pendulum.LENGTH * np.sin(theta) - pendulum.DAMPING * thetadot
+                   + 3.0 * torque / (pendulum.MASS * pendulum.LENGTH**2))
+            v = thetadot + pendulum.DT * acc
+            return np.stack([theta + pendulum.DT * v, v], axis=1)
+
+        def h(x, u):
+            return np.stack([np.sin(x[:, 0]), np.cos(x[:, 0]), x[:, 1], u[:, 0]], axis=1)
+
+        def h_T(x):
+            return np.stack([np.sin(x[:, 0]), np.cos(x[:, 0]), x[:, 1]], axis=1)
+
+        return f, h, h_T
+    module = {"cartpole": cartpole, "double_cartpole": double_cartpole}[name]
+    params = module.PARAMS
+
+    def f_chain(x, u):  # the closed form in numpy (PoleChainParams.accelerations), semi-implicit Euler
+        k = params.poles + 1
+        q, qd = x[:, :k], x[:, k:]
+        qd = qd + params.dt * params.accelerations(q, qd, params.force(u))
+        return np.concatenate([q + params.dt * qd, qd], axis=1)
+
+    return f_chain, module.features, module.terminal_features
+
+
+def compiled_model(name: str):
+    if name == "pendulum":
+        return pendulum.dynamics, pendulum.features, pendulum.terminal_features
+    params = {"cartpole": cartpole.PARAMS, "double_cartpole": double_cartpole.PARAMS}[name]
+    return params.compiled_step(), poles.chain_features, poles.chain_terminal_features
+
+
+def make_task(name: str, f, h, h_T):
+    """The built-in task with its model functions replaced by (f, h, h_T)."""
+    base = i2c.tasks.make(name)
+    cost = base.cost
+    dyn = i2c.FunctionDynamics(f, base.dim_x, base.dim_u, noise_cov=base.dynamics.noise_cov)
+    cost = i2c.QuadraticCost(cost.target, cost.weight, h=h, terminal_target=cost.terminal_target,
+                             terminal_weight=cost.terminal_weight, terminal_h=h_T)
+    return i2c.Task(dyn, cost, base.x0, base.horizon, name=name, settings=base.settings,
+                    action_limits=base.action_limits, dt=base.dt)
+
+
+def attach_compiled(solver, f, h, h_T) -> None:
+    """Stand-in for the factors' declared ``compiled`` attribute (to be set by DynamicsFactor.from_task and
+    CostFactor when the task's functions are numba-compiled): mark the graph's families."""
+    for family in solver.graph.factors:
+        if family.kind == "dynamics":
+            object.__setattr__(family, "compiled", kernels.as_stage_function(f))
+        elif getattr(family, "is_cost", False):
+            fn = kernels.as_state_function(h_T) if family.on_state else kernels.as_stage_function(h)
+            object.__setattr__(family, "compiled", fn)
+
+
+def per_iteration(task, backend, iterations: int, compiled=None) -> float:
+    solver = i2c.I2C(task, inference=backend)
+    if compiled is not None:
+        attach_compiled(solver, *compiled)
+    solver.fit(iterations=2, refine=0)  # warm-up (compilation)
+    return float(np.median(solver.fit(iterations=iterations, refine=0).history.time))
+
+
+def dynamics_floor(task, points: int, f, repeats: int = 5) -> float:
+    """Seconds for T calls of f on ``points`` points (the backend's points of one step)."""
+    rng = np.random.default_rng(0)
+    x, u = rng.standard_normal((points, task.dim_x)), rng.standard_normal((points, task.dim_u))
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(task.horizon):
+            f(x, u)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def linear_per_step(repeats: int = 7) -> float:
+    p = random_problem(np.random.default_rng(1000), 4, 2, T=1000, noise=0.01)
+    graph = to_graph(p)
+    estep(graph)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        estep(graph)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)) / 1000
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--iterations", type=int, default=20)
+    parser.add_argument("--skip-gh", action="store_true")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    warm = compiled_model("double_cartpole")
+    per_iteration(make_task("double_cartpole", *warm), "cubature", 1, warm)
+    compile_s = time.perf_counter() - start
+    stats = kernels._compiled_sweep().stats
+    source = "loaded from the numba cache" if stats.cache_hits else "compiled (empty cache)"
+    print(f"first call (double cart-pole, cubature, 3 EM iterations, kernels {source}): {compile_s:.2f} s\n")
+    backends = {"cubature": lambda d: 2 * d, "unscented": lambda d: 2 * d + 1}
+    print("| task | backend | numpy model ms / iter | dynamics floor ms | ratio | compiled model ms / iter | "
+          "research code ms / iter (recorded) |")
+    print("|---|---|---|---|---|---|---|")
+    for name in TASKS:
+        numpy_f = numpy_model(name)
+        comp = compiled_model(name)
+        for backend, points in backends.items():
+            task = make_task(name, *numpy_f)
+            ms = 1e3 * per_iteration(task, backend, args.iterations)
+            floor = 1e3 * dynamics_floor(task, points(task.dim_x + task.dim_u), numpy_f[0])
+            fast = 1e3 * per_iteration(make_task(name, *comp), backend, args.iterations, comp)
+            research = f"{RESEARCH_MS[name]:.1f}" if backend == "cubature" else "-"
+            print(f"| {name} | {backend} | {ms:.2f} | {floor:.2f} | {ms / floor:.2f} | {fast:.3f} | {research} |",
+                  flush=True)
+    if not args.skip_gh:
+        comp = compiled_model("double_cartpole")
+        task = make_task("double_cartpole", *comp)
+        backend = i2c.GaussHermite(4, max_points=20_000)
+        solver = i2c.I2C(task, inference=backend)
+        attach_compiled(solver, *comp)
+        solver.fit(iterations=1, refine=0)
+        tracemalloc.start()
+        result = solver.fit(iterations=3, refine=0)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        gh = float(np.median(result.history.time))
+        numpy_task = make_task("double_cartpole", *numpy_model("double_cartpole"))
+        floor = dynamics_floor(numpy_task, 4**7, numpy_model("double_cartpole")[0], repeats=1)
+        print(f"\nGauss-Hermite(4), double cart-pole (16,384 points), compiled model: {gh:.3f} s per iteration "
+              f"(under tracemalloc), peak traced memory {peak / 2**30:.3f} GB; numpy dynamics floor {floor:.2f} s")
+    print(f"\nlinear E-step, dx = 4, du = 2, T = 1000: {1e6 * linear_per_step():.2f} us per time step")
+
+
+if __name__ == "__main__":
+    main()

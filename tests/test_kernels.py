@@ -1,0 +1,140 @@
+"""The compiled E-step against a plain-numpy reference sweep written here (independent of i2c_fg.kernels)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import i2c_fg as i2c
+from i2c_fg import kernels
+from i2c_fg.estep import estep, forward
+from i2c_fg.graph import ControlGraph
+from i2c_fg.tasks import pendulum
+
+from conftest import to_graph  # noqa: E402
+from reference import random_problem  # noqa: E402
+
+#: Compiled and numpy sweeps do the same arithmetic in another order: they agree to round-off.
+ROUND_OFF = 1e-12
+
+
+def numpy_cubature_forward(graph: ControlGraph, f, h, h_T):
+    """Reference forward filter of the standard graph with cubature, in numpy: the filtered means [T, d]
+    and covariances, the predicted x_T and the innovations' log density (without the log normaliser)."""
+    T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
+    d = dx + du
+    ctrl, dyn = graph.control.affine, graph.dynamics
+    stage, terminal = [c for c in graph.costs if not c.on_state][0], [c for c in graph.costs if c.on_state][0]
+    low, high = dyn.limits
+
+    def moments(g, m, P):
+        n = m.shape[0]
+        xi = np.sqrt(n) * np.vstack([np.eye(n), -np.eye(n)])
+        X = m + xi @ np.linalg.cholesky(P).T
+        Y = g(X)
+        mu = Y.mean(0)
+        return mu, (Y - mu).T @ (Y - mu) / (2 * n), (X - m).T @ (Y - mu) / (2 * n)
+
+    def update(m, P, mom, y, R):
+        mu_y, S_y, C = mom
+        S = S_y + R
+        G = np.linalg.solve(S, C.T).T
+        v = y - mu_y
+        ll = -0.5 * (v @ np.linalg.solve(S, v) + np.linalg.slogdet(2 * np.pi * S)[1])
+        return m + G @ v, P - G @ S @ G.T, ll
+
+    m, P = graph.initial.prior.mean, graph.initial.prior.cov
+    means, covs, ll = np.empty((T, d)), np.empty((T, d, d)), 0.0
+    for t in range(T):
+        K, k, S = ctrl.H[t], ctrl.b[t], ctrl.Omega[t]
+        m, P = np.r_[m, K @ m + k], np.block([[P, P @ K.T], [K @ P, K @ P @ K.T + S]])
+        E = stage.measurement.E[t]
+        m, P, l = update(m, P, moments(lambda v: h(v[:, :dx], v[:, dx:]) @ E.T, m, P),
+                         stage.measurement.target[t], np.eye(E.shape[0]) / graph.alpha)
+        ll += l
+        means[t], covs[t] = m, P
+        mu, S_y, _ = moments(lambda v: f(v[:, :dx], np.clip(v[:, dx:], low, high)), m, P)
+        m, P = mu, S_y + dyn.noise_cov[t]
+    E = terminal.measurement.E[0]
+    m, P, l = update(m, P, moments(lambda v: h_T(v) @ E.T, m, P), terminal.measurement.target[0],
+                     np.eye(E.shape[0]) / graph.alpha)
+    return means, covs, m, P, ll + l
+
+
+def random_pendulum_graph(seed: int):
+    rng = np.random.default_rng(seed)
+    task = pendulum.make(horizon=30, seed=seed)
+    prior = i2c.LinearGaussianPolicy(0.3 * rng.standard_normal((30, 1, 2)), rng.standard_normal((30, 1)),
+                                     np.broadcast_to(0.2 + rng.random() * np.eye(1), (30, 1, 1)))
+    return ControlGraph.from_task(task, prior, alpha=0.5 + rng.random())
+
+
+def attach(graph, f, h, h_T):
+    """The factors' ``compiled`` attribute (to be declared by the factors; set here by hand)."""
+    for family in graph.factors:
+        if family.kind == "dynamics":
+            object.__setattr__(family, "compiled", kernels.as_stage_function(f))
+        elif getattr(family, "is_cost", False):
+            object.__setattr__(family, "compiled", kernels.as_state_function(h_T) if family.on_state
+                               else kernels.as_stage_function(h))
+    return graph
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_compiled_and_python_sweeps_equal_the_numpy_reference_on_a_nonlinear_task(seed):
+    f, h, h_T = pendulum.dynamics, pendulum.features, pendulum.terminal_features
+    python_graph = random_pendulum_graph(seed)
+    compiled_graph = attach(random_pendulum_graph(seed), f, h, h_T)
+    means, covs, m_T, P_T, ll = numpy_cubature_forward(python_graph, f, h, h_T)
+    normaliser = sum(c.log_normalizer(python_graph.alpha) for c in python_graph.costs)
+    for graph in (python_graph, compiled_graph):
+        fwd = forward(graph, i2c.Cubature())
+        np.testing.assert_allclose(fwd.filtered_mean, means, rtol=0, atol=ROUND_OFF)
+        np.testing.assert_allclose(fwd.filtered_cov, covs, rtol=0, atol=ROUND_OFF)
+        np.testing.assert_allclose(fwd.terminal_mean, m_T, rtol=0, atol=ROUND_OFF)
+        np.testing.assert_allclose(fwd.terminal_cov, P_T, rtol=0, atol=ROUND_OFF)
+        assert fwd.log_likelihood - normaliser == pytest.approx(ll, rel=ROUND_OFF)
+    a, _ = estep(python_graph, i2c.Cubature())
+    b, _ = estep(compiled_graph, i2c.Cubature())
+    np.testing.assert_allclose(a.mean, b.mean, rtol=0, atol=ROUND_OFF)
+    np.testing.assert_allclose(a.cov, b.cov, rtol=0, atol=ROUND_OFF)
+    np.testing.assert_allclose(a.controller.K, b.controller.K, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("dx,du", [(2, 1), (4, 2)])
+def test_information_kernel_equals_the_numpy_rts_sweep_on_random_linear_tasks(dx, du):
+    p = random_problem(np.random.default_rng(dx), dx, du, T=20, noise=0.05, feedback_prior=True)
+    info, _ = estep(to_graph(p))
+    rts, _ = estep(to_graph(p), smoother="rts")  # the covariance-form sweep in numpy
+    np.testing.assert_allclose(info.mean, rts.mean, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(info.cov, rts.cov, rtol=0, atol=1e-10)
+
+
+def test_small_dense_kernels_equal_lapack():
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((7, 7))
+    S = A @ A.T + 0.1 * np.eye(7)
+    L, info = kernels.cholesky(S)
+    assert info == 0
+    np.testing.assert_allclose(L, np.linalg.cholesky(S), rtol=0, atol=1e-13)
+    assert kernels.cholesky(-S)[1] == 1
+    M = rng.standard_normal((12, 7))
+    R = kernels.qr_r(M)
+    np.testing.assert_allclose(np.abs(R), np.abs(np.linalg.qr(M, mode="r")), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(R.T @ R, M.T @ M, rtol=0, atol=1e-12)
+
+
+def test_non_finite_dynamics_in_the_compiled_sweep_names_the_step():
+    import numba as nb
+
+    @nb.njit(cache=False)
+    def blows_up(x, u):
+        out = x.copy()
+        if x.shape[0] > 0 and abs(x[0, 1]) >= 0.0:
+            out[0, 0] = np.inf
+        return out
+
+    graph = attach(random_pendulum_graph(0), blows_up, pendulum.features, pendulum.terminal_features)
+    with pytest.raises(i2c.NumericalError, match="non-finite") as caught:
+        forward(graph, i2c.Cubature())
+    assert caught.value.time_step == 0
