@@ -49,7 +49,7 @@ def numpy_cubature_forward(graph: ControlGraph, f, h, h_T):
         K, k, S = ctrl.H[t], ctrl.b[t], ctrl.Omega[t]
         m, P = np.r_[m, K @ m + k], np.block([[P, P @ K.T], [K @ P, K @ P @ K.T + S]])
         E = stage.measurement.E[t]
-        m, P, l = update(m, P, moments(lambda v: h(v[:, :dx], v[:, dx:]) @ E.T, m, P),
+        m, P, l = update(m, P, moments(lambda v, E=E: h(v[:, :dx], v[:, dx:]) @ E.T, m, P),
                          stage.measurement.target[t], np.eye(E.shape[0]) / graph.alpha)
         ll += l
         means[t], covs[t] = m, P
