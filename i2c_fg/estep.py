@@ -507,7 +507,9 @@ _SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
                    2: "cost factor: function returned non-finite values",
                    3: "the cost innovation covariance lost positive definiteness",
                    4: "the predicted state covariance lost positive definiteness",
-                   5: "the belief covariance is not positive definite"}
+                   5: "the belief covariance is not positive definite",
+                   6: "non-finite values in the cost innovation covariance",
+                   7: "non-finite values in the predicted state covariance"}
 
 
 def _sweep_failure(status: int, step: int, messages) -> NumericalError:

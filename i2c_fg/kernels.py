@@ -439,7 +439,8 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     Returns the Forward fields, the records for the linearisation (the control prior's forms; the
     stage, dynamics and terminal moments), the log-likelihood of the innovations and (status, time step):
     status 0 fine, 1 non-finite dynamics output, 2 non-finite cost output, 3 lost definiteness of a cost
-    innovation covariance, 4 of the predicted state covariance, 5 of a belief covariance.
+    innovation covariance, 4 of the predicted state covariance, 5 of a belief covariance, 6 and 7: the
+    cost innovation or predicted state covariance became non-finite.
     """
     T, dx, _ = Q.shape
     du = kc.shape[1]
@@ -501,7 +502,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                 st_C[t] = C_vy
             mu, C, v, L, info = condition_on_measurement(mu, C, mu_y, S_y, C_vy, y_star[t], noise_y)
             if info != 0:
-                return _failed(3, t)
+                return _failed(3 if np.isfinite(S_y).all() else 6, t)
             log_lik += innovation_log_density(v, L)
         filt_mean[t] = mu
         filt_cov[t] = C
@@ -525,7 +526,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
         mu, C, cross_t, info = predict(mu_y, S_y, C_vy, Q[t])
         cross[t] = cross_t
         if info != 0:
-            return _failed(4, t + 1)
+            return _failed(4 if np.isfinite(C).all() else 7, t + 1)
     pred_mean[T] = mu
     pred_cov[T] = C
     if rT > 0 and condition:
@@ -544,7 +545,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             tm_C[0] = C_vy
         mu, C, v, L, info = condition_on_measurement(mu, C, mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha)
         if info != 0:
-            return _failed(3, T)
+            return _failed(3 if np.isfinite(S_y).all() else 6, T)
         log_lik += innovation_log_density(v, L)
     return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C),
             (lin_K, lin_k, lin_S, st_mu, st_S, st_C, dyn_mu, dyn_S, dyn_C, tm_mu, tm_S, tm_C),
