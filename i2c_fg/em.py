@@ -41,9 +41,9 @@ import gtsam
 import numpy as np
 
 from . import _checks
-from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_estep, terminal_kl
 from .converge import polish as polish_plan
 from .converge import rollout_cost
+from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_estep, terminal_kl
 from .estep import SMOOTHERS, Posterior, estep, prior_marginals
 from .gaussian import Gaussian, NumericalError
 from .graph import ControlGraph, Linearization

@@ -19,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.linalg import lapack
 
+from .. import kernels
 from ..gaussian import NumericalError, psd_root
 
 #: Negative eigenvalues of a belief covariance down to this fraction of its
@@ -54,12 +55,12 @@ def evaluate(g: Callable[[np.ndarray], np.ndarray], X: np.ndarray) -> np.ndarray
 def weighted_moments(g: Callable[[np.ndarray], np.ndarray], m: np.ndarray, P: np.ndarray, xi: np.ndarray,
                      w_m: np.ndarray, w_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Moments of y = g(x), x ~ N(m, P), from unit points xi [n, d] and weights (module docstring)."""
-    dX = xi @ sqrt_cov(P).T
-    Y = evaluate(g, m + dX)
-    mu = w_m @ Y
-    dY = Y - mu
-    wdY = w_c[:, None] * dY
-    return mu, 0.5 * (dY.T @ wdY + wdY.T @ dY), dX.T @ wdY
+    m = np.ascontiguousarray(m, dtype=np.float64)
+    xi, w_m, w_c = (np.array(a, dtype=np.float64) for a in (xi, w_m, w_c))  # writeable: one kernel type
+    X = kernels.points_from_root(m, np.ascontiguousarray(sqrt_cov(P)), xi)
+    Y = np.ascontiguousarray(evaluate(g, X))
+    mu, S, C, _ = kernels.weighted_moments(X, Y, m, w_m, w_c)  # streamed: no [n, d, d] temporaries
+    return mu, S, C
 
 
 def batched_sqrt_cov(P: np.ndarray) -> np.ndarray:
@@ -75,13 +76,15 @@ def expected_squared_distance(g_all: Callable[[np.ndarray], np.ndarray], target:
     """E ||target_t - g_t(x)||^2 under x ~ N(M_t, P_t) for all t at once, = ||target_t - mu_t||^2 + tr S_t.
 
     g_all maps points [T, n, d] to [T, n, dy] in one call; target [T, dy]; M [T, d]; P [T, d, d].
+    Holds [T, n, d] points at once: for large rules stream the steps instead (the E-step does).
     """
-    X = M[:, None, :] + np.einsum("nd,ted->tne", xi, batched_sqrt_cov(P))
+    X = M[:, None, :] + xi @ np.swapaxes(batched_sqrt_cov(P), 1, 2)
     Y = np.asarray(g_all(X), dtype=np.float64)
+    del X
     if not math.isfinite(float(Y.sum())):
         bad = int(np.argmin(np.isfinite(Y).all(axis=(1, 2))))
         raise NumericalError("function returned non-finite values at the smoothed belief", time_step=bad)
     mu = np.einsum("n,tny->ty", w_m, Y)
-    dev = Y - mu[:, None, :]
+    Y -= mu[:, None, :]
     e = target - mu
-    return np.einsum("ty,ty->t", e, e) + np.einsum("n,tny,tny->t", w_c, dev, dev)
+    return np.einsum("ty,ty->t", e, e) + np.einsum("n,tny,tny->t", w_c, Y, Y)
