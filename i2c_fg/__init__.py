@@ -5,6 +5,7 @@
 """
 
 from . import baselines, inference, tasks
+from .covariance import FixedBeta, HarmonicBeta, LinearBeta, closed_loop, control_energy, kl_gaussian
 from .em import (
                  ALPHA_MAX,
                  I2C,
@@ -28,7 +29,8 @@ from .problem import FunctionDynamics, LinearDynamics, MeasurementModel, Quadrat
 __version__ = "0.1.0"
 
 __all__ = [
-    "ALPHA_MAX", "LinearGaussian", "MeasurementModel", "Settings", "baselines",
+    "ALPHA_MAX", "LinearGaussian", "MeasurementModel", "Settings", "baselines", "FixedBeta", "HarmonicBeta",
+    "LinearBeta", "closed_loop", "control_energy", "kl_gaussian",
     "CalibratedAlpha", "closed_form_alpha", "ClosedFormAlpha", "ControlGraph", "Cubature", "estep", "evaluate",
     "Evaluation", "ExpertPolicy", "FixedAlpha", "FunctionDynamics", "GaussHermite", "Gaussian", "History", "I2C",
     "I2CResult", "inference", "LinearDynamics", "LinearGaussianPolicy", "Linearization", "Linearize", "LQRSolution",

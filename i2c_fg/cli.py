@@ -43,6 +43,7 @@ from . import tasks as task_registry
 from .baselines import METHODS as BASELINES
 from .baselines import solve as solve_baseline
 from .em import CONTROLLERS, I2C
+from .evaluate import evaluate
 from .gaussian import NumericalError
 from .inference import MonteCarlo
 from .inference import names as backend_names
@@ -191,6 +192,8 @@ def _parser() -> argparse.ArgumentParser:
                        "(default: the task's)")
     solve.add_argument("--refine", type=int, default=None, help="refining iterations after EM: feedback "
                        "controller, alpha held fixed (default: the task's, 0 for most)")
+    solve.add_argument("--polish", type=int, default=None, help="Gauss-Newton iterations about the rollout after "
+                       "EM and refine, then one E-step (default: the task's; 0 turns the phase off)")
     solve.add_argument("--tol", type=float, default=None, help="stop the first phase early when the expected "
                        "cost changes by less than this relative amount (default: run every iteration)")
     solve.add_argument("--max-time", type=float, default=None, help="wall-time budget of the solve in seconds "
@@ -230,7 +233,8 @@ def _check_solve_arguments(args) -> None:
     if args.task not in task_registry.names():
         raise UsageError(f"unknown task {args.task!r}; available: {', '.join(task_registry.names())}")
     for name, value, minimum in (("--iterations", args.iterations, 1), ("--refine", args.refine, 0),
-                                 ("--horizon", args.horizon, 1), ("--seed", args.seed, 0)):
+                                 ("--horizon", args.horizon, 1), ("--seed", args.seed, 0),
+                                 ("--polish", args.polish, 0)):
         if value is not None and value < minimum:
             raise UsageError(f"{name} must be >= {minimum}, got {value}")
     for name, value in (("--tol", args.tol), ("--max-time", args.max_time)):
@@ -238,8 +242,9 @@ def _check_solve_arguments(args) -> None:
             raise UsageError(f"{name} must be a finite number > 0, got {value}")
     if args.method != "i2c" and args.method not in BASELINES:
         raise UsageError(f"--method must be i2c or one of {', '.join(sorted(BASELINES))}, got {args.method!r}")
-    if args.method != "i2c" and (args.inference, args.controller, args.refine, args.tol) != (None,) * 4:
-        raise UsageError(f"--inference, --controller, --refine and --tol are options of i2c, not of {args.method}")
+    if args.method != "i2c" and (args.inference, args.controller, args.refine, args.tol, args.polish) != (None,) * 5:
+        raise UsageError(f"--inference, --controller, --refine, --polish and --tol are options of i2c, not of "
+                         f"{args.method}")
     if args.inference is not None and args.inference not in backend_names():
         raise UsageError(f"--inference must be one of {', '.join(backend_names())}, got {args.inference!r}")
 
@@ -264,8 +269,10 @@ def solve(args) -> dict:
     solver = I2C(task, inference=inference, controller=args.controller)
     iterations = args.iterations if args.iterations is not None else task.settings.iterations
     refine = args.refine if args.refine is not None else task.settings.refine
-    print(_plan(task, solver, iterations, refine, args.tol, args.max_time), flush=True)
-    fit_args = {"iterations": iterations, "refine": refine, "tol": args.tol, "progress": not args.quiet}
+    print(_plan(task, solver, iterations, refine, args.tol, args.max_time, args.polish), flush=True)
+    polish = args.polish if args.polish is not None else task.settings.polish
+    fit_args = {"iterations": iterations, "refine": refine, "tol": args.tol, "progress": not args.quiet,
+                "polish": polish}
     if args.max_time is not None:
         fit_args["max_time"] = args.max_time
     try:
@@ -278,7 +285,8 @@ def solve(args) -> dict:
     summary = _summary(task, solver, result, x, u, args, make_args, iterations, refine, phases)
     lqr = None
     try:
-        lqr = task_lqr(task)
+        # a covariance-control task's cost is control energy alone: LQR's answer is u = 0, no reference
+        lqr = task_lqr(task) if task.terminal_distribution is None else None
     except ValueError:
         pass
     if lqr is not None:
@@ -371,27 +379,30 @@ def _write_gif(staging: Path, task, x: np.ndarray) -> None:
         plotting.gif(frames, staging / "rollout.gif", durations)
 
 
-def _plan(task, solver, iterations: int, refine: int, tol: float | None, max_time: float | None) -> str:
+def _plan(task, solver, iterations: int, refine: int, tol: float | None, max_time: float | None,
+          polish: int | None = None) -> str:
     """The phases fit will run, in one line."""
     update = type(solver.alpha_update).__name__
     plan = (f"{task.name}: {iterations} EM iteration{'s' * (iterations != 1)} ({solver.controller} controller, "
             f"{update} from {solver.alpha:.4g}, {type(solver.backend).__name__})")
     plan += (f", then {refine} refining iteration{'s' * (refine != 1)} (feedback controller, alpha fixed)"
              if refine else ", no refining iterations")
+    polish = solver.task.settings.polish if polish is None else polish
+    polish = polish if task.terminal_distribution is None else 0
+    if polish:
+        plan += f", then up to {polish} Gauss-Newton iterations about the rollout and one E-step (polish)"
     if tol is not None:
-        plan += f"; EM stops early at a relative cost change below {tol:g}"
+        plan += f"; EM stops early at a relative change of the rollout cost below {tol:g}"
     if max_time is not None:
         plan += f"; time budget {max_time:g} s"
     return plan
 
 
 def _phases(history, refine: int) -> dict:
-    """Iterations and wall time per phase. fit runs the refining phase after the first one stops,
-    so the last min(refine, N) iterations are the refinement."""
-    done = min(refine, history.iterations)
-    split = history.iterations - done
-    return {"em": {"iterations": split, "wall_time_s": float(history.time[:split].sum())},
-            "refine": {"iterations": done, "wall_time_s": float(history.time[split:].sum())}}
+    """Iterations and wall time per phase ("em", "refine", "polish"), from the history's phase column."""
+    return {name: {"iterations": int(np.sum(history.phase == name)),
+                   "wall_time_s": float(history.time[history.phase == name].sum())}
+            for name in ("em", "refine", "polish")}
 
 
 def _rollout(task, policy) -> tuple[np.ndarray, np.ndarray]:
@@ -443,6 +454,8 @@ def _summary(task, solver, result, x, u, args, make_args, iterations, refine, ph
         "phases": phases,
         "iterations": int(result.history.iterations),
         "alpha": float(result.alpha),
+        "terminal_kl": (None if task.terminal_distribution is None
+                        else float(result.history.terminal_kl[-1])),
         "planned_expected_cost": post.total_cost,
         "rollout_on": "pybullet" if plant is not None else "model",
         "rollout_cost": float(task.trajectory_cost(x, u).sum()),
@@ -455,8 +468,9 @@ def _summary(task, solver, result, x, u, args, make_args, iterations, refine, ph
 def _print_summary(summary: dict) -> None:
     phases = summary["phases"]
     refine = phases["refine"]["iterations"]
+    polished = phases["polish"]["iterations"]
     print(f"task {summary['task']}: {phases['em']['iterations']} EM iterations"
-          + (f" + {refine} refining" if refine else "")
+          + (f" + {refine} refining" if refine else "") + (" + Gauss-Newton polish" if polished else "")
           + f", {1e3 * summary['time_per_iteration_s']:.2f} ms per iteration, final alpha {summary['alpha']:.4g}")
     where = "the PyBullet plant" if summary["rollout_on"] == "pybullet" else "the model"
     print(f"  planned expected cost {summary['planned_expected_cost']:.6g}, "
@@ -504,6 +518,14 @@ def _write(staging: Path, task, result, x, u, lqr, phases, keep) -> None:
     plotting.save(plotting.gains(result.policy, None if lqr is None else lqr.K, reference_label="exact LQR",
                                  dt=task.dt, state_names=task.state_names, action_names=task.action_names),
                   staging / "gains.png")
+    if task.terminal_distribution is not None:  # covariance control: the distribution and the KL per iteration
+        plotting.save(plotting.kl_history(result.history, title=f"{task.name}: KL(closed-loop x_T || target)"),
+                      staging / "kl.png")
+        sampled = evaluate(task, result.policy, rollouts=200, seed=0, sample_policy=True).states
+        plotting.save(plotting.state_distribution(result.posterior, task.terminal_distribution, sampled,
+                                                  state_names=task.state_names,
+                                                  title=f"{task.name}: plan, target, 200 stochastic rollouts"),
+                      staging / "distribution.png")
     _write_gif(staging, task, x)
     keep(staging)
 

@@ -70,7 +70,7 @@ def test_solve_linear_writes_every_output_and_summary_matches(tmp_path, capsys):
 def test_cartpole_writes_a_real_time_gif_and_a_refine_phase(tmp_path, capsys):
     out = tmp_path / "cp"
     assert main(["solve", "cartpole", "--horizon", "40", "--iterations", "3", "--refine", "1", "--out", str(out),
-                 "--seed", "2", "--quiet"]) == 0
+                 "--seed", "2", "--quiet", "--polish", "0"]) == 0
     stdout = capsys.readouterr().out
     assert "then 1 refining iteration (feedback controller, alpha fixed)" in stdout
     assert "rollout cost on the PyBullet plant" in stdout
@@ -261,7 +261,7 @@ def test_the_plan_shows_the_refine_phase_and_refine_can_be_turned_off(capsys):
     out = capsys.readouterr().out
     assert out.startswith("double_cartpole: 1 EM iteration (expert controller")
     assert "then 10 refining iterations (feedback controller, alpha fixed)" in out.splitlines()[0]
-    assert "1 EM iterations + 10 refining" in out
+    assert re.search(r"1 EM iterations \+ ([1-9]|10) refining", out)  # refine stops when the rollout stalls
     assert main(["solve", "double_cartpole", "--horizon", "4", "--iterations", "1", "--refine", "0",
                  "--quiet"]) == 0
     assert "no refining iterations" in capsys.readouterr().out
@@ -351,5 +351,14 @@ def test_unknown_method_and_unknown_sweep_are_one_line_errors(tmp_path):
     one_line_error(cli("solve", "linear", "--method", "newton"), 2,
                    "--method must be i2c or one of cem, ilqr, me_ilqg, sqp, got 'newton'")
     one_line_error(cli("solve", "linear", "--method", "ilqr", "--controller", "feedback"), 2,
-                   "--inference, --controller, --refine and --tol are options of i2c, not of ilqr")
+                   "--inference, --controller, --refine, --polish and --tol are options of i2c, not of ilqr")
     one_line_error(cli("sweep", "no-such-sweep", "--out", str(tmp_path / "s")), 2, "unknown sweep 'no-such-sweep'")
+
+
+def test_covariance_control_solve_writes_the_kl_and_distribution_figures(tmp_path):
+    out = tmp_path / "cov"
+    proc = cli("solve", "linear_covariance", "--quiet", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["terminal_kl"] <= 1e-6 and "lqr_cost" not in summary  # control energy alone: no LQR reference
+    assert {"kl.png", "distribution.png"} <= {p.name for p in out.iterdir()}

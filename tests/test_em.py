@@ -148,3 +148,20 @@ def test_lost_definiteness_is_reported():
     # P_1 ~ 1e180, P_2 overflows
     assert info.value.iteration == 1 and info.value.time_step == 2
     assert "non-finite" in str(info.value)
+
+
+@pytest.mark.parametrize("task", [None, "linear", {"horizon": 3}])
+def test_the_task_argument_must_be_a_task(task):
+    with pytest.raises(ValueError, match="task must be an i2c_fg.Task"):
+        i2c.I2C(task)
+
+
+def test_linear_task_with_noise_recommends_a_plan_that_predicts_the_rollouts():
+    """With process noise the linear task plans certainty-equivalent: the planned cost is what the policy
+    achieves (within the noise's own spread), where the stochastic plan at alpha = 300 is risk seeking."""
+    task = i2c.tasks.make("linear", noise_cov=1e-4 * np.eye(2))
+    result = i2c.I2C(task).fit()
+    median = np.median(i2c.evaluate(task, result.policy, rollouts=50, seed=0).costs)
+    assert result.posterior.total_cost == pytest.approx(median, rel=0.05)
+    with pytest.warns(RuntimeWarning, match="risk"):
+        i2c.I2C(task, stochastic=True).fit()

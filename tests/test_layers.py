@@ -14,13 +14,13 @@ PACKAGE = Path(__file__).resolve().parents[1] / "i2c_fg"
 
 #: The layer of each module (dotted name below i2c_fg; a package's entry covers its submodules).
 LAYERS = {
-    "values": ["_checks", "gaussian", "policy"],
+    "values": ["_checks", "gaussian", "policy", "kernels"],  # kernels: compiled small dense algebra
     "problem": ["problem", "tasks", "rollout", "lqr"],
     "inference": ["inference"],
     "factors": ["factors"],
     "graph": ["graph", "nonlinear_graph"],
     # the baselines need only the problem layer; EM's convergence phase uses their Gauss-Newton recursion
-    "estep": ["estep", "kernels", "baselines"],
+    "estep": ["estep", "baselines"],
     "em": ["em", "covariance", "converge"],
     "edges": ["evaluate", "plant", "plotting", "mpc", "estimation", "sweep", "sweeps", "studies",
               "cli", "__main__", "__init__"],

@@ -146,7 +146,7 @@ def test_linearize_uses_the_models_jacobian_when_given():
 def test_gtsam_agrees_with_rts_under_the_expert_prior():
     """The expert prior's Gaussian form depends on the forward belief; the exported graph carries it."""
     task = i2c.tasks.make("pendulum", horizon=40)
-    result = i2c.I2C(task, controller="expert").fit(iterations=5)
+    result = i2c.I2C(task, controller="expert").fit(iterations=5, polish=0)
     assert isinstance(result.prior, i2c.ExpertPolicy)
     graph = ControlGraph.from_task(task, result.prior, result.alpha)
     assert not graph.is_affine

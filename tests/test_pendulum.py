@@ -17,7 +17,7 @@ def task():
 
 @pytest.fixture(scope="module")
 def solved(task):
-    return i2c.I2C(task, inference="cubature").fit()
+    return i2c.I2C(task, inference="cubature").fit(polish=0)  # EM itself (the polish: tests/test_swing_up.py)
 
 
 def _upright(posterior):
@@ -70,7 +70,7 @@ def test_expert_weight_is_one_at_the_plan_and_decays_with_mahalanobis_distance(s
 
 
 def test_expert_controller_runs_in_em(task):
-    result = i2c.I2C(task, controller="expert").fit(iterations=60)
+    result = i2c.I2C(task, controller="expert").fit(iterations=60, polish=0)
     assert isinstance(result.prior, i2c.ExpertPolicy)
     assert np.isfinite(result.posterior.total_cost)
 

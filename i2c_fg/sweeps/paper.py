@@ -144,7 +144,7 @@ def i2c_cell(task: str, controller: str, stochastic: bool, seed: int, rollouts: 
     solver = I2C(problem, controller=controller, stochastic=stochastic,
                  inference=None if inference is None else backend(inference))
     start = time.perf_counter()
-    result = solver.fit(iterations=iterations, refine=refine)
+    result = solver.fit(iterations=iterations, refine=refine, polish=0)  # the paper's i2c: EM alone
     elapsed = time.perf_counter() - start
     return {"planned_cost": float(result.posterior.total_cost), **rollout_stats(problem, result.policy, rollouts, seed),
             "iterations": result.history.iterations, "time_fit": elapsed,
@@ -169,7 +169,7 @@ def baseline_cell(task: str, method: str, seed: int, rollouts: int, noise: float
 def i2c_time_cell(task: str, inference: str, iterations: int, seed: int, horizon: int | None = None) -> dict:
     """Median wall time of one EM iteration with backend ``inference`` (no refinement)."""
     problem = make_task(task, seed=seed, horizon=horizon)
-    result = I2C(problem, inference=backend(inference)).fit(iterations=iterations, refine=0)
+    result = I2C(problem, inference=backend(inference)).fit(iterations=iterations, refine=0, polish=0)
     return {"planned_cost": float(result.posterior.total_cost), "iterations": result.history.iterations,
             "time_per_iteration": statistics.median(result.history.time.tolist())}
 

@@ -19,6 +19,13 @@ the coupling 0.1 x_1.
 
 Recommended solver settings: feedback controller, a broad control prior
 N(0, 100) and a fixed alpha = 300, with which EM converges to the LQR gains.
+With process noise (``noise_cov``) the recommendation plans certainty-equivalent
+(``stochastic=False``): planning with the noise at alpha = 300 is the risk-seeking
+regime, where alpha Sigma_eta is large against the value's curvature and the
+risk-sensitive recursion P~ = (P^-1 + alpha Sigma_eta)^-1 discounts most of the
+noise's cost, so the plan stops predicting what the policy achieves (measured with
+noise 1e-4 I: planned 837, rollout median 2.7e8, LQR 28,145). For a linear-quadratic
+problem certainty equivalence is exact: the LQR gains are optimal with additive noise too.
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ def make(horizon: int = 60, noise_cov: np.ndarray | None = None, x0_cov: float =
         terminal_target=GOAL,
         terminal_weight=np.diag([10.0, 10.0]),
     )
+    settings = SETTINGS if noise_cov is None else SETTINGS.replace(stochastic=False)
     return Task(dynamics, cost, Gaussian(np.array([5.0, 5.0]), x0_cov * np.eye(2)), horizon, name="linear",
-                settings=SETTINGS, success=lambda x: bool(np.linalg.norm(x - GOAL) < 0.1),
+                settings=settings, success=lambda x: bool(np.linalg.norm(x - GOAL) < 0.1),
                 state_names=("x1", "x2"), action_names=("u",))
