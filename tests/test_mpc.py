@@ -1,0 +1,168 @@
+"""Receding-horizon i2c: window bookkeeping against the quadcopter's own window rule and a fresh plan, the first
+action against a whole-task plan by the EM solver, the original code's quirks, the flip, and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import i2c_fg as i2c
+from i2c_fg.em import closed_form_alpha
+from i2c_fg.estep import prior_marginals
+from i2c_fg.graph import ControlGraph
+from i2c_fg.mpc import MPC
+from i2c_fg.tasks import quadcopter
+
+#: Equal computations in a different order (the MPC's window graph against I2C's task graph).
+ROUND_OFF = 1e-9
+
+
+def cost_families(graph: ControlGraph):
+    stage = next(f for f in graph.costs if not f.on_state)
+    terminal = next(f for f in graph.costs if f.on_state)
+    return stage, terminal
+
+
+def whitened(targets: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """E z* for the weight's whitener, E^T E = weight (written here from the eigendecomposition)."""
+    lam, V = np.linalg.eigh(weight)
+    keep = lam > 1e-10 * lam.max()
+    E = np.sqrt(lam[keep])[:, None] * V[:, keep].T
+    return targets @ E.T
+
+
+@pytest.fixture(scope="module")
+def shifted():
+    """A quadcopter MPC (closed-form calibration) started and shifted 47 times: windows 47..56 cross the flip."""
+    task = quadcopter.make(noise="low")
+    mpc = MPC(task, controller="feedback", observation="full", calibration="closed_form", warm_start=2)
+    window = mpc.start(task.x0)
+    calibrated = window.alpha
+    for _ in range(47):
+        plan = mpc.plan(window, task.x0)
+        window = mpc.shift(plan.window)
+    return task, mpc, window, calibrated
+
+
+def test_after_shifts_every_cell_has_the_alpha_target_and_terminal_flag_of_a_fresh_plan(shifted):
+    task, mpc, window, calibrated = shifted
+    H, start = mpc.window, window.start
+    assert start == 47
+    graph = mpc.graph(window, task.x0)
+    fresh = ControlGraph.from_task(mpc.window_task(start, task.x0), mpc.fresh(start, calibrated).prior, calibrated)
+    stage, terminal = cost_families(graph)
+    fresh_stage, fresh_terminal = cost_families(fresh)
+    # targets: the quadcopter's own window rule (written by its task, not by the MPC)
+    z, x_end = quadcopter.window_targets(start, H)
+    np.testing.assert_array_equal(stage.measurement.target, whitened(z, np.asarray(task.cost.weight)))
+    np.testing.assert_array_equal(stage.measurement.target, fresh_stage.measurement.target)
+    # the terminal factor is on the window's last state, with the reference's moving target
+    assert tuple(terminal.steps) == (H,) and tuple(stage.steps) == tuple(range(H))
+    np.testing.assert_array_equal(terminal.measurement.target[0], whitened(x_end[None], quadcopter.Q_TERMINAL)[0])
+    assert x_end[2] == 2 * np.pi and not np.allclose(x_end, np.r_[15.0, 20 / 3, 0, 0, 0, 0])  # flip, not the goal
+    # one alpha, the calibrated one, for every cell including the one appended last (not the initial alpha)
+    assert graph.alpha == fresh.alpha == calibrated != mpc.alpha
+    for t in stage.steps:
+        np.testing.assert_array_equal(stage.noise(t, graph.alpha), fresh_stage.noise(t, fresh.alpha))
+    # the appended cell's prior is the task's control prior at start + H - 1
+    prior = mpc.control_prior
+    np.testing.assert_array_equal(window.prior.k[-1], prior.k[start + H - 1])
+    np.testing.assert_array_equal(window.prior.cov[-1], prior.cov[start + H - 1])
+    np.testing.assert_array_equal(window.prior.K[-1], 0.0)
+
+
+def test_windows_past_the_task_end_clamp_to_its_last_targets(shifted):
+    task, mpc, _, calibrated = shifted
+    stage, terminal = cost_families(mpc.graph(mpc.fresh(95, calibrated), task.x0))
+    z, x_end = quadcopter.window_targets(95, mpc.window)
+    np.testing.assert_array_equal(stage.measurement.target, whitened(z, np.asarray(task.cost.weight)))
+    np.testing.assert_array_equal(terminal.measurement.target[0], whitened(x_end[None], quadcopter.Q_TERMINAL)[0])
+
+
+@pytest.mark.parametrize("controller", ["feedback", "open_loop"])
+def test_window_equal_to_the_task_gives_the_first_action_of_the_whole_plan(controller):
+    task = quadcopter.make(horizon=10)
+    W, n = 4, 2
+    mpc = MPC(task, controller=controller, window=10, sweeps=n, warm_start=W, observation="full",
+              calibration="closed_form")
+    action = mpc.plan(mpc.start(task.x0), task.x0).action
+    # the same schedule by the EM solver on the whole task: calibrate, W iterations, recalibrate, n iterations
+    first = i2c.I2C(task, alpha_update=i2c.CalibratedAlpha(), controller=controller).fit(iterations=W, refine=0)
+    alpha = closed_form_alpha(prior_marginals(first.graph.with_prior(first.prior, first.alpha),
+                                              i2c.inference.resolve("cubature")))
+    second = i2c.I2C(task, alpha=alpha, alpha_update="fixed", control_prior=first.prior,
+                     controller=controller).fit(iterations=n, refine=0)
+    expected = task.saturate(second.policy(0, task.x0.mean[None]))[0]
+    np.testing.assert_allclose(action, expected, rtol=0, atol=ROUND_OFF)
+
+
+def test_open_loop_calibration_propagates_a_consistent_joint():
+    # quirk (vii): the open-loop prior's simulated joint of tau_t has Cov(x, u) = 0 and is PSD at every step
+    task = quadcopter.make(horizon=10)
+    mpc = MPC(task, controller="open_loop", observation="full", calibration="closed_form", warm_start=3)
+    window = mpc.start(task.x0)
+    marginals = prior_marginals(mpc.graph(window, task.x0), mpc.inference)
+    np.testing.assert_array_equal(marginals.cov[:, :6, 6:], 0.0)
+    assert np.min(np.linalg.eigvalsh(marginals.cov)) > 0.0
+    assert window.alpha == pytest.approx(closed_form_alpha(marginals), rel=ROUND_OFF)
+
+
+def test_applied_action_is_the_conditional_mean_at_the_belief_not_the_smoothed_action():
+    task = quadcopter.make(noise="high")
+    wide = i2c.Gaussian(task.x0.mean + np.r_[0.3, -0.2, 0.1, 0, 0, 0], 0.05 * np.eye(6))
+    conditional = MPC(task, observation="full", state_cov=wide.cov, warm_start=3)
+    smoothed = MPC(task, observation="full", state_cov=wide.cov, warm_start=3, applied="smoothed")
+    window = conditional.start(wide)
+    plan = conditional.plan(window, wide)
+    K, k = plan.posterior.policy().K[0], plan.posterior.policy().k[0]
+    np.testing.assert_allclose(plan.action, task.saturate((K @ wide.mean + k)[None])[0], rtol=0, atol=1e-12)
+    other = smoothed.plan(window, wide).action
+    # with P_t this wide the cost moves the smoothed x_0 and the two actions part (measured 0.4 N)
+    assert np.abs(other - plan.action).max() > 0.05
+
+
+def test_fully_observed_and_partially_observed_episodes_run_and_share_the_process_noise():
+    task = quadcopter.make(noise="low")
+    full = MPC(task, observation="full").run(seed=4, steps=5)
+    partial = MPC(task).run(seed=4, steps=5)
+    assert full.states.shape == (6, 6) and full.measurements is None and np.isnan(full.cost)
+    assert partial.measurements.shape == (5, 8)
+    # the filter's belief is close to the truth with the low-noise sensor (1e-3 m)
+    assert np.abs(partial.belief_mean - partial.states[:5]).max() < 5e-3
+
+
+def test_low_noise_i2c_feedback_completes_the_flip_on_five_of_five_seeds():
+    task = quadcopter.make(noise="low")
+    mpc = MPC(task, controller="feedback")
+    episodes = [mpc.run(seed) for seed in range(5)]
+    assert all(e.success for e in episodes), [e.cost for e in episodes]
+    # the paper's Box2D plant scored 39.98 / 41.03 (10th / 90th); ours (no walls or caps) measured 24.3 - 24.6
+    assert max(e.cost for e in episodes) < 30.0
+
+
+def test_bad_input_is_refused_before_any_work():
+    task = quadcopter.make(noise="low")
+    calls = []
+
+    def g(x):
+        calls.append(1)
+        return np.zeros((x.shape[0], 7))
+
+    wrong = i2c.MeasurementModel(g, 8, 1e-6 * np.eye(8))
+    with pytest.raises(ValueError, match=r"sensor g must return shape \[N, 8\]"):
+        MPC(task, sensor=wrong)
+    assert calls == [1]
+
+    class NotPD:
+        g, dim_y, noise_cov = staticmethod(lambda x: x[:, :2]), 2, np.array([[1.0, 2.0], [2.0, 1.0]])
+
+    with pytest.raises(ValueError, match="sensor noise_cov must be symmetric positive definite"):
+        MPC(task, sensor=NotPD())
+    with pytest.raises(ValueError, match="window must be at most the task's horizon 100, got 101"):
+        MPC(task, window=101)
+    with pytest.raises(ValueError, match="sweeps must be an integer >= 1, got 0"):
+        MPC(task, sweeps=0)
+    with pytest.raises(ValueError, match="method must be one of i2c, ilqr"):
+        MPC(task, method="cem")
+    with pytest.raises(ValueError, match="no measurement model"):
+        MPC(i2c.tasks.make("cartpole"), window=10, sweeps=1, warm_start=1)
