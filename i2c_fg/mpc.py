@@ -135,11 +135,12 @@ class Episode(NamedTuple):
     alpha: float
 
 
-def _scores(task: Task) -> tuple[Callable[[Array, Array], float], Callable[[Array], bool | None]]:
-    """The task's episode score and success criterion: the quadcopter's own (evaluation_cost, episode_success),
-    otherwise the total trajectory cost and ``task.success`` at the final state."""
+def _scores(task: Task) -> tuple[Callable[[Array, Array], float], Callable[[Array], bool | None], bool]:
+    """The task's episode score, success criterion and whether the score is defined for a partial episode: the
+    quadcopter's own (evaluation_cost over the steps run, episode_success), otherwise the total trajectory cost
+    and ``task.success`` at the final state (whole episodes only)."""
     if isinstance(task.params, quadcopter.QuadcopterParams):
-        return quadcopter.evaluation_cost, quadcopter.episode_success
+        return quadcopter.evaluation_cost, quadcopter.episode_success, True
 
     def cost(x: Array, u: Array) -> float:
         return float(task.trajectory_cost(x, u).sum())
@@ -147,7 +148,7 @@ def _scores(task: Task) -> tuple[Callable[[Array, Array], float], Callable[[Arra
     def success(x: Array) -> bool | None:
         return None if task.success is None else bool(task.success(x[-1]))
 
-    return cost, success
+    return cost, success, False
 
 
 def _task_prior(task: Task, control_prior) -> LinearGaussianPolicy:
@@ -445,11 +446,9 @@ class MPC:
         finally:
             if sim is not None:
                 sim.close()
-        score, success = _scores(task)
-        if T == task.horizon:
-            cost, ok = float(score(states, actions)), success(states)
-        else:
-            cost, ok = float("nan"), None
+        score, success, partial = _scores(task)
+        cost = float(score(states, actions)) if (T == task.horizon or partial) else float("nan")
+        ok = success(states) if T == task.horizon else None
         return Episode(states, actions, means, covs, ys, cost, ok, step_time, warm, float(window.alpha))
 
 

@@ -125,7 +125,7 @@ def test_fully_observed_and_partially_observed_episodes_run_and_share_the_proces
     task = quadcopter.make(noise="low")
     full = MPC(task, observation="full").run(seed=4, steps=5)
     partial = MPC(task).run(seed=4, steps=5)
-    assert full.states.shape == (6, 6) and full.measurements is None and np.isnan(full.cost)
+    assert full.states.shape == (6, 6) and full.measurements is None and np.isfinite(full.cost) and full.success is None
     assert partial.measurements.shape == (5, 8)
     # the filter's belief is close to the truth with the low-noise sensor (1e-3 m)
     assert np.abs(partial.belief_mean - partial.states[:5]).max() < 5e-3

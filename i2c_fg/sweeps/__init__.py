@@ -7,7 +7,9 @@ imports nothing heavy:
 - ``paper-table``: the paper's stochastic swing-up table (pendulum, cart-pole; i2c S/CE with
   the expert, open-loop and feedback controllers, and the SQP, iLQR, ME-iLQG baselines);
 - ``paper-time``: time per EM iteration on the double cart-pole by inference backend (and
-  baseline), with the dynamics-evaluation floor, relative to iLQR.
+  baseline), with the dynamics-evaluation floor, relative to iLQR;
+- ``mpc``: the partially observed quadcopter flip under MPC (i2c and iLQR, open loop and feedback, low
+  and high sensor noise), one seeded episode per cell.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 SWEEPS: dict[str, str] = {
     "paper-table": "i2c_fg.sweeps.paper:table_sweep",
     "paper-time": "i2c_fg.sweeps.paper:time_sweep",
+    "mpc": "i2c_fg.sweeps.mpc:mpc_sweep",
 }
 
 
