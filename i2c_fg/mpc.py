@@ -226,7 +226,6 @@ class MPC:
         object.__setattr__(self, "calibration", _choice(
             "calibration", defaults.get("calibration", "closed_form") if self.calibration is None else self.calibration,
             CALIBRATIONS))
-        defaults = DEFAULTS.get(task.name, {})
         settings = task.settings
         for name, minimum in (("window", 1), ("sweeps", 1), ("warm_start", 0)):
             value = getattr(self, name)

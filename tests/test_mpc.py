@@ -166,3 +166,18 @@ def test_bad_input_is_refused_before_any_work():
         MPC(task, method="cem")
     with pytest.raises(ValueError, match="no measurement model"):
         MPC(i2c.tasks.make("cartpole"), window=10, sweeps=1, warm_start=1)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["pendulum"], "task must be one of cartpole, quadcopter, got 'pendulum'"),
+    (["quadcopter", "--seeds", "0"], "--seeds must be an integer >= 1, got 0"),
+    (["quadcopter", "--method", "cem"], "--method must be one of i2c, ilqr, got 'cem'"),
+    (["quadcopter", "--noise", "medium"], "--noise must be one of low, high, got 'medium'"),
+    (["quadcopter", "--bogus"], "unrecognized arguments: --bogus"),
+])
+def test_command_line_rejects_bad_arguments_with_one_line(argv, message, capsys):
+    from i2c_fg.mpc import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err

@@ -16,6 +16,8 @@ import pytest
 from nbclient import NotebookClient
 
 import i2c_fg as i2c
+from i2c_fg.mpc import MPC
+from i2c_fg.tasks import quadcopter
 
 from reference import PAPER_EXAMPLE_ERRORS, QUOTED, ROUND_OFF, paper_example_belief, paper_example_exact
 
@@ -49,6 +51,14 @@ PROBES = {
         "truth_mean": "extra['truth'][0].tolist()",
         "truth_cov": "extra['truth'][1].tolist()",
         "moments_2d": "{r['method']: [r['mean_error'], r['cov_error'], r['kl']] for r in study.moments_2d(QUICK)[0]}",
+    },
+    "06_mpc": {
+        "low_costs": "list(map(float, low_costs))",
+        "low_success": "low_success",
+        "low_error": "low_error",
+        "velocity_std": "velocity_std",
+        "high_cost": "float(high_episode.cost)",
+        "ilqr_cost": "float(ilqr_episode.cost)",
     },
 }
 
@@ -122,6 +132,20 @@ def test_inference_study(monkeypatch):
         np.testing.assert_allclose(numbers["moments_2d"][name][:2], figures, rtol=QUOTED, err_msg=name)
     # "linearisation misses the bend entirely (KL ~ 47)": KL(truth || fit), measured 47.53
     assert numbers["moments_2d"]["linearize"][2] == pytest.approx(47.53, rel=QUOTED)
+
+
+def test_mpc(monkeypatch):
+    numbers = run_notebook("06_mpc", monkeypatch)
+    # the notebook's episodes are the library's, recomputed here from the same seeds (deterministic)
+    low = quadcopter.make(noise="low")
+    episode = MPC(low, controller="feedback").run(0)
+    assert numbers["low_costs"][0] == pytest.approx(episode.cost, rel=1e-9)
+    assert all(numbers["low_success"])
+    # "the filter knows the state to about a millimetre" (measured 1e-3)
+    assert numbers["low_error"] < 5e-3
+    # the high-noise belief of the velocities is wider (measured 10x)
+    assert numbers["velocity_std"]["high"] > 3 * numbers["velocity_std"]["low"]
+    assert numbers["high_cost"] > numbers["low_costs"][0]
 
 
 @pytest.mark.parametrize("path", sorted(DIRECTORY.glob("*.ipynb")), ids=lambda p: p.stem)
