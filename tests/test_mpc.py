@@ -136,7 +136,7 @@ def test_low_noise_i2c_feedback_completes_the_flip_on_five_of_five_seeds():
     mpc = MPC(task, controller="feedback")
     episodes = [mpc.run(seed) for seed in range(5)]
     assert all(e.success for e in episodes), [e.cost for e in episodes]
-    # the paper's Box2D plant scored 39.98 / 41.03 (10th / 90th); ours (no walls or caps) measured 24.3 - 24.6
+    # the paper's Box2D plant scored 39.98 / 41.03 (10th / 90th); ours (no walls or caps) measured 24.31 - 24.50
     assert max(e.cost for e in episodes) < 30.0
 
 
