@@ -141,7 +141,7 @@ def test_mpc(monkeypatch):
     episode = MPC(low, controller="feedback").run(0)
     assert numbers["low_costs"][0] == pytest.approx(episode.cost, rel=1e-9)
     assert all(numbers["low_success"])
-    # "the filter knows the state to about a millimetre" (measured 2.6e-3)
+    # "the filter knows the state to a few millimetres" (measured 2.6e-3)
     assert numbers["low_error"] < 5e-3
     # the high-noise belief of the velocities is wider (measured 20x: 0.014 against 0.0007 m/s)
     assert numbers["velocity_std"]["high"] > 3 * numbers["velocity_std"]["low"]
