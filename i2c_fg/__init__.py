@@ -6,6 +6,7 @@
 
 from . import baselines, inference, tasks
 from .covariance import FixedBeta, HarmonicBeta, LinearBeta, closed_loop, control_energy, kl_gaussian
+from .mpc import MPC
 from .em import (
                  ALPHA_MAX,
                  I2C,
@@ -30,7 +31,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ALPHA_MAX", "LinearGaussian", "MeasurementModel", "Settings", "baselines", "FixedBeta", "HarmonicBeta",
-    "LinearBeta", "closed_loop", "control_energy", "kl_gaussian",
+    "LinearBeta", "MPC", "closed_loop", "control_energy", "kl_gaussian",
     "CalibratedAlpha", "closed_form_alpha", "ClosedFormAlpha", "ControlGraph", "Cubature", "estep", "evaluate",
     "Evaluation", "ExpertPolicy", "FixedAlpha", "FunctionDynamics", "GaussHermite", "Gaussian", "History", "I2C",
     "I2CResult", "inference", "LinearDynamics", "LinearGaussianPolicy", "Linearization", "Linearize", "LQRSolution",

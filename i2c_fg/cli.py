@@ -559,7 +559,8 @@ def study(args) -> None:
 
 
 #: Commands implemented in their own modules (each has main(argv) -> int), listed in --help.
-DELEGATED = {"sweep": ("i2c_fg.sweep", "run a sweep of seeded cells on dask.distributed ('i2c-fg sweep --help')")}
+DELEGATED = {"sweep": ("i2c_fg.sweep", "run a sweep of seeded cells on dask.distributed ('i2c-fg sweep --help')"),
+             "mpc": ("i2c_fg.mpc", "closed-loop receding-horizon episodes with state estimation ('i2c-fg mpc --help')")}
 
 
 def main(argv: list[str] | None = None) -> int:
