@@ -6,7 +6,6 @@
 
 from . import baselines, inference, tasks
 from .covariance import FixedBeta, HarmonicBeta, LinearBeta, closed_loop, control_energy, kl_gaussian
-from .mpc import MPC
 from .em import (
                  ALPHA_MAX,
                  I2C,
@@ -24,6 +23,7 @@ from .gaussian import Gaussian, LinearGaussian, NotPositiveDefinite, NumericalEr
 from .graph import ControlGraph, Linearization
 from .inference import Cubature, GaussHermite, Linearize, MonteCarlo, Unscented
 from .lqr import LQRSolution, solve_lqr, task_lqr
+from .mpc import MPC
 from .policy import ExpertPolicy, LinearGaussianPolicy
 from .problem import FunctionDynamics, LinearDynamics, MeasurementModel, QuadraticCost, Settings, Task
 

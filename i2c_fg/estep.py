@@ -310,7 +310,7 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
             elif kind == "measurement":
                 if condition:
                     mu, C, v, L = _measure(family, i, t, mu, C, dx, stacked, rules, backend, records,
-                                           noises[i] if getattr(family, "is_cost", False)
+                                           noises[i] if family.is_cost
                                            else family.noise(t, alpha))
                     log_lik += kernels.innovation_log_density(v, L)
             elif kind == "dynamics":
@@ -358,7 +358,7 @@ def _measure(family, i, t, mu, C, dx, stacked, rules, backend, records, noise):
         moments = kernels.affine_moments(H[j], b[j], Omega[j], mean_in, cov_in)
     else:
         rule = rules.get(mean_in.shape[0])
-        if rule is not None and getattr(family, "is_cost", False):
+        if rule is not None and family.is_cost:
             moments = _point_moments(family.function(t), mean_in, cov_in, rule, family.measurement.rows,
                                      family.name, t)
         else:
@@ -422,7 +422,7 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
             where = "terminal" if tuple(f.steps) == (graph.horizon,) and f.on_state else "stage"
             if where == "stage" and (f.on_state or tuple(f.steps) != tuple(range(graph.horizon))):
                 return None
-            if index[where] is not None or not getattr(f, "is_cost", False):
+            if index[where] is not None or not f.is_cost:
                 return None
             index[where] = i
     funcs = {}
@@ -432,7 +432,7 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
         if family is None or family.affine is not None:
             funcs[where] = None
             continue
-        compiled = getattr(family, "compiled", None)  # the protocol's optional compiled model function
+        compiled = family.compiled
         if compiled is None:
             return None
         funcs[where] = compiled

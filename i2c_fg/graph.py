@@ -122,7 +122,7 @@ class ControlGraph:
     @property
     def costs(self) -> tuple:
         """The cost families (stage and terminal)."""
-        return tuple(f for f in self.factors if getattr(f, "is_cost", False))
+        return tuple(f for f in self.factors if f.is_cost)
 
     @property
     def cost_rank(self) -> int:

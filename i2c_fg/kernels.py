@@ -580,6 +580,11 @@ def _compiled_sweep():
     return nb.njit(_sweep_signature(), cache=True, nogil=True)(_forward_sweep)
 
 
+def is_compiled(fn) -> bool:
+    """True for a numba.njit function (a model the compiled sweep can call)."""
+    return isinstance(fn, Dispatcher)
+
+
 def as_stage_function(fn):
     """A numba-compiled f(x, u) with :data:`STAGE_SIGNATURE` compiled (ValueError for anything else)."""
     return _as_function(fn, STAGE_SIGNATURE, "f(x, u)")

@@ -40,8 +40,10 @@ class FactorFamily(Protocol):
     """The protocol of factor families (module docstring)."""
 
     kind: ClassVar[str]
+    is_cost: ClassVar[bool]  # a cost term (its expected value and rank enter the M-step)
     steps: range | tuple[int, ...]
     affine: LinearGaussian | None  # time-stacked over ``steps`` when the family is affine
+    compiled: object | None  # a numba-compiled model function for the compiled sweep, or None
 
     def keys(self, t: int) -> Keys: ...
 

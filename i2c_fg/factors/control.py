@@ -30,6 +30,8 @@ class ControlPriorFactor:
 
     policy: LinearGaussianPolicy | ExpertPolicy
     kind: ClassVar[str] = "control"
+    is_cost: ClassVar[bool] = False
+    compiled: ClassVar[None] = None
     steps: range = field(init=False)
     affine: LinearGaussian | None = field(init=False)
 

@@ -17,6 +17,7 @@ from typing import ClassVar
 import numpy as np
 from gtsam.symbol_shorthand import U, X
 
+from .. import kernels
 from ..gaussian import LinearGaussian
 from ..inference import checked_moments, statistical_linearization
 from ..inference.quadrature import expected_squared_distance
@@ -29,7 +30,8 @@ class CostFactor:
 
     measurement: whitened targets and weights, one row block per step; h: None or batched
     h(v [N, n]) -> [N, dz] of the factor's input v (tau or x); dim_x: splits tau; on_state: the
-    input is x alone; affine: the exact linear form when h is None; name: for messages.
+    input is x alone; affine: the exact linear form when h is None; name: for messages; compiled: the
+    task's h (h_T) when it is a numba function, for the compiled sweep, else None.
     """
 
     measurement: WhitenedMeasurement
@@ -39,6 +41,7 @@ class CostFactor:
     on_state: bool
     affine: LinearGaussian | None
     name: str = "cost"
+    compiled: object | None = None
     kind: ClassVar[str] = "measurement"
     is_cost: ClassVar[bool] = True
 
@@ -50,7 +53,8 @@ class CostFactor:
         if m.rows == 0:
             return None
         h = None if cost.h is None else (lambda tau, h=cost.h, dx=dim_x: h(tau[:, :dx], tau[:, dx:]))
-        return cls(m, h, range(horizon), dim_x, False, _affine(m) if cost.h is None else None, "cost")
+        compiled = kernels.as_stage_function(cost.h) if kernels.is_compiled(cost.h) else None
+        return cls(m, h, range(horizon), dim_x, False, _affine(m) if cost.h is None else None, "cost", compiled)
 
     @classmethod
     def terminal(cls, cost, horizon: int, dim_x: int) -> CostFactor | None:
@@ -61,7 +65,8 @@ class CostFactor:
         if m.rows == 0:
             return None
         affine = _affine(m) if cost.terminal_h is None else None
-        return cls(m, cost.terminal_h, (horizon,), dim_x, True, affine, "terminal cost")
+        compiled = kernels.as_state_function(cost.terminal_h) if kernels.is_compiled(cost.terminal_h) else None
+        return cls(m, cost.terminal_h, (horizon,), dim_x, True, affine, "terminal cost", compiled)
 
     def keys(self, t: int) -> Keys:
         return Keys((X(t),) if self.on_state else (X(t), U(t)), None)

@@ -16,6 +16,7 @@ from typing import ClassVar
 import numpy as np
 from gtsam.symbol_shorthand import U, X
 
+from .. import kernels
 from ..gaussian import LinearGaussian
 from ..inference import checked_moments, statistical_linearization
 from .base import Keys, affine_at
@@ -27,7 +28,8 @@ class DynamicsFactor:
 
     transition: the task's f_t(x, sat(u)) (``Task.transition``); jacobian: batched
     d f / d [x, u] [N, dx, dx+du] of the applied action, or None; limits: the action limits
-    (None: unbounded); dim_x; noise: Sigma_eta [T, dx, dx]; affine: exact (F, c, 0) or None.
+    (None: unbounded); dim_x; noise: Sigma_eta [T, dx, dx]; affine: exact (F, c, 0) or None; compiled: the
+    task's f when it is a numba function (the compiled sweep applies the action limits itself), else None.
     """
 
     transition: Callable[[np.ndarray, np.ndarray, int], np.ndarray]
@@ -36,7 +38,9 @@ class DynamicsFactor:
     dim_x: int
     noise_cov: np.ndarray
     affine: LinearGaussian | None
+    compiled: object | None = None
     kind: ClassVar[str] = "dynamics"
+    is_cost: ClassVar[bool] = False
 
     @classmethod
     def from_task(cls, task, stochastic: bool = True) -> DynamicsFactor:
@@ -48,8 +52,9 @@ class DynamicsFactor:
         if exact is not None:
             F, c = exact
             affine = LinearGaussian(np.ascontiguousarray(F), c, np.zeros((T, dx, dx)))
-        jacobian = getattr(task.dynamics, "jacobian", None)  # a declared field of FunctionDynamics only
-        return cls(task.transition, jacobian, task.action_limits, dx, noise, affine)
+        f = getattr(task.dynamics, "f", None)  # FunctionDynamics' batched model (LinearDynamics is affine)
+        compiled = kernels.as_stage_function(f) if affine is None and kernels.is_compiled(f) else None
+        return cls(task.transition, task.dynamics.jacobian, task.action_limits, dx, noise, affine, compiled)
 
     @property
     def steps(self) -> range:

@@ -18,6 +18,8 @@ class InitialStateFactor:
 
     prior: Gaussian
     kind: ClassVar[str] = "initial"
+    is_cost: ClassVar[bool] = False
+    compiled: ClassVar[None] = None
     steps: tuple[int, ...] = (0,)
     affine: LinearGaussian = field(init=False)
 

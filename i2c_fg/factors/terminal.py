@@ -69,6 +69,7 @@ class TerminalDistributionFactor:
     kind: ClassVar[str] = "measurement"
     on_state: ClassVar[bool] = True
     is_cost: ClassVar[bool] = False
+    compiled: ClassVar[None] = None
     affine: ClassVar[None] = None  # belief-dependent: linearised at the forward prediction
     steps: tuple[int, ...] = field(init=False)
 

@@ -16,7 +16,8 @@ def chain_task(name, params, horizon, integrator, x0, x0_cov, noise, features, t
     if integrator not in ("euler", "rk4"):
         raise ValueError(f"integrator must be 'euler' or 'rk4', got {integrator!r}")
     dx = params.dim_x
-    dynamics = FunctionDynamics(partial(params.step, integrator=integrator), dx, 1, noise_cov=noise * np.eye(dx))
+    # the numba-compiled closed form (equal to params.step to round-off): the compiled E-step calls it directly
+    dynamics = FunctionDynamics(params.compiled_step(integrator), dx, 1, noise_cov=noise * np.eye(dx))
     cost = QuadraticCost(target, weight, h=features, terminal_target=terminal_target,
                          terminal_weight=terminal_weight, terminal_h=terminal_features)
     settings = dict(settings)

@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._chain_task import chain_task
-from .poles import PoleChainParams
+from .poles import PoleChainParams, chain_features, chain_terminal_features
 
 PARAMS = PoleChainParams(cart_mass=0.37, pole_masses=(0.127,), pole_lengths=(2 * 0.3365,), gravity=9.81,
                          gear=1.0, force_limit=5.0, dt=0.004, substeps=1)
@@ -55,8 +55,8 @@ def make(horizon: int = 500, params: PoleChainParams = PARAMS, seed: int = 0, in
     return chain_task(
         name="cartpole", params=params, horizon=horizon, integrator=integrator,
         x0=np.array([0.0, np.pi, 0.0, 0.0]), x0_cov=1e-5, noise=1e-8,
-        features=features, target=np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), weight=np.diag(np.r_[weights, 1.0]),
-        terminal_features=terminal_features, terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 0.0]),
+        features=chain_features, target=np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), weight=np.diag(np.r_[weights, 1.0]),
+        terminal_features=chain_terminal_features, terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 0.0]),
         terminal_weight=np.diag(weights),
         settings={"inference": "cubature", "alpha": 1.0 / 80.0, "alpha_update": "closed_form",
                   "controller": "expert", "sigma_u": 3.0, "iterations": 100, "refine": 10, "polish": 100},

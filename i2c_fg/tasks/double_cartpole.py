@@ -40,7 +40,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._chain_task import chain_task
-from .poles import PoleChainParams
+from .poles import PoleChainParams, chain_features, chain_terminal_features
 
 PARAMS = PoleChainParams(cart_mass=0.37, pole_masses=(0.127, 0.127), pole_lengths=(0.3365, 0.3365), gravity=9.81,
                          gear=3.0, force_limit=10.0, dt=0.008, substeps=1)
@@ -60,8 +60,8 @@ def make(horizon: int = 250, params: PoleChainParams = PARAMS, seed: int = 0, in
     return chain_task(
         name="double_cartpole", params=params, horizon=horizon, integrator=integrator,
         x0=np.array([0.0, np.pi, np.pi, 0.0, 0.0, 0.0]), x0_cov=1e-6, noise=1e-6,
-        features=features, target=np.array([0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
-        weight=np.diag(np.r_[weights, 1e-4]), terminal_features=terminal_features,
+        features=chain_features, target=np.array([0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
+        weight=np.diag(np.r_[weights, 1e-4]), terminal_features=chain_terminal_features,
         terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0]), terminal_weight=np.diag(weights),
         settings={"inference": "cubature", "alpha": 20.0, "alpha_update": "ratio_limited",
                   "controller": "expert", "sigma_u": 3.0, "iterations": 200, "refine": 10, "polish": 100},
