@@ -11,7 +11,10 @@ methods are the paper's Table 2:
   (certainty equivalent); E / FF / FB is the control prior EM uses between iterations
   (``controller="expert" | "open_loop" | "feedback"``); the executed policy is always the
   posterior feedback controller of the last E-step;
-- SQP (CE, FF), iLQR (CE, FB), ME-iLQG (S, FB): ``i2c_fg.baselines.solve``.
+- SQP (CE, FF), iLQR (CE, FB), ME-iLQG (S, FB): ``i2c_fg.baselines.solve`` with the options of
+  BASELINE_OPTIONS. SQP executes its open-loop optimum with TV-LQR feedback about it (as the paper's
+  table note says), iLQR its box-DDP feedback controller, ME-iLQG the mean of its stochastic controller,
+  planned with the same Sigma_eta as i2c's S rows.
 
 Every method of a task sees the same rollout seed, so the percentiles are computed on common
 random numbers (the same x_0 and eta draws). Alongside: ``nominal_cost``, the noise-free
@@ -22,7 +25,10 @@ posterior's expected cost ``planned_cost`` = sum_t E_q[C_t].
 linearisation, cubature and Gauss-Hermite of degree 4 (4^7 = 16,384 points per factor and
 step), the time per iteration of iLQR and ME-iLQG, and a floor: T batched calls of the task's
 f on exactly the points each backend evaluates (counted by running it once), i.e. the
-cost of the dynamics alone. The summary divides each by iLQR's time per iteration.
+cost of the dynamics alone. A baseline's time per iteration is the median of the increments of its
+``history.time`` (so setup, e.g. building the CasADi graph, is left out, and iLQR's line search is in),
+the i2c one the median of ``history.time``; the mean is recorded beside it (``time_mean_iteration``,
+the paper's "average iteration time"). The summary divides each by iLQR's median time per iteration.
 """
 
 from __future__ import annotations
@@ -74,6 +80,11 @@ I2C_METHODS = {
 }
 #: Baselines: label -> the method name of ``i2c_fg.baselines.solve``.
 BASELINES = {"SQP (CE, FF)": "sqp", "iLQR (CE, FB)": "ilqr", "ME-iLQG (S, FB)": "me_ilqg"}
+#: Baseline options by task and method (the rest are the method's defaults). iLQR on the pendulum: from
+#: the default lambda_0 = 1 it stops in a local minimum (nominal 17,320 after 200 iterations); lambda_0 =
+#: 100 damps the first steps and reaches the best known 12,586.49 from the same seed-0 guess as i2c (208
+#: iterations), as in tests/test_baselines.py. ME-iLQG: the paper's KL bounds (me_ilqg.KL_BOUNDS).
+BASELINE_OPTIONS = {"pendulum": {"ilqr": {"iterations": 300, "lambda_init": 100.0}}}
 
 TABLE_TASKS = ("pendulum", "cartpole")
 #: --quick: short horizons, few iterations and rollouts, i2c only.
@@ -162,8 +173,17 @@ def baseline_cell(task: str, method: str, seed: int, rollouts: int, noise: float
     start = time.perf_counter()
     result = baselines.solve(method, problem, seed=seed, **(options or {}))
     elapsed = time.perf_counter() - start
-    return {**rollout_stats(problem, result.policy, rollouts, seed), "iterations": int(result.iterations),
-            "time_fit": elapsed, "time_per_iteration": elapsed / max(int(result.iterations), 1)}
+    return {"planned_cost": float(result.cost), **rollout_stats(problem, result.policy, rollouts, seed),
+            "iterations": int(result.iterations), "converged": bool(result.converged), "time_fit": elapsed,
+            **_iteration_times(result.history.time)}
+
+
+def _iteration_times(cumulative: np.ndarray) -> dict[str, float]:
+    """Median and mean wall time per iteration from a baseline's cumulative history.time [n]."""
+    steps = np.diff(np.r_[0.0, cumulative])
+    if steps.size == 0:
+        return {"time_per_iteration": float("nan"), "time_mean_iteration": float("nan")}
+    return {"time_per_iteration": float(np.median(steps)), "time_mean_iteration": float(steps.mean())}
 
 
 def i2c_time_cell(task: str, inference: str, iterations: int, seed: int, horizon: int | None = None) -> dict:
@@ -171,7 +191,8 @@ def i2c_time_cell(task: str, inference: str, iterations: int, seed: int, horizon
     problem = make_task(task, seed=seed, horizon=horizon)
     result = I2C(problem, inference=backend(inference)).fit(iterations=iterations, refine=0)
     return {"planned_cost": float(result.posterior.total_cost), "iterations": result.history.iterations,
-            "time_per_iteration": statistics.median(result.history.time.tolist())}
+            "time_per_iteration": statistics.median(result.history.time.tolist()),
+            "time_mean_iteration": float(np.mean(result.history.time))}
 
 
 def baseline_time_cell(task: str, method: str, seed: int, horizon: int | None = None,
@@ -183,7 +204,8 @@ def baseline_time_cell(task: str, method: str, seed: int, horizon: int | None = 
     start = time.perf_counter()
     result = baselines.solve(method, problem, seed=seed, **(options or {}))
     elapsed = time.perf_counter() - start
-    return {"iterations": int(result.iterations), "time_per_iteration": elapsed / max(int(result.iterations), 1)}
+    return {"planned_cost": float(result.cost), "iterations": int(result.iterations), "time_fit": elapsed,
+            **_iteration_times(result.history.time)}
 
 
 def floor_cell(task: str, inference: str, seed: int, horizon: int | None = None, repeats: int = 5) -> dict:
@@ -241,8 +263,9 @@ def table_cells(quick: bool = False) -> list[Cell]:
         if quick:
             continue
         for label, method in BASELINES.items():
+            options = BASELINE_OPTIONS.get(task, {}).get(method)
             cells.append(Cell(f"{task}/{_slug(label)}", "i2c_fg.sweeps.paper:baseline_cell",
-                              {**common, "method": method}))
+                              {**common, "method": method, **({"options": options} if options else {})}))
     if not quick:
         for noise in NOISE_LEVELS:
             for label in ("i2c (S, E)", "i2c (CE, E)"):
@@ -337,15 +360,16 @@ def time_summary(table: Table) -> str:
         paper_reference = PAPER_TIME["linearize"]
     lines = [
         "# paper-time: double cart-pole, time per iteration", "",
-        f"Median wall time of one EM iteration (i2c) or mean time per iteration (baselines), and the dynamics "
-        f"floor (T batched calls of f on the backend's own number of points, fastest of 5), relative to "
-        f"{reference_name}. The paper's ratios are relative to iLQR"
+        f"Median wall time of one iteration (EM for i2c; backward pass, line search and rollout for the "
+        f"baselines; mean beside it) and the dynamics floor (T batched calls of f on the backend's own number "
+        f"of points, fastest of 5), relative to {reference_name}'s median. The paper's ratios (averages) are "
+        f"relative to iLQR"
         + ("" if reference_name == "iLQR" else f", divided here by its linearised i2c's {paper_reference}")
         + ". Wall times depend on what else the cores run (run with --workers 1 on a quiet machine for "
         "timing); the paper's ratios are from other code and another machine, not the same experiment.", "",
-        "| method | points | ms / iteration | relative | paper | floor ms | floor relative | floor / iteration | "
-        "status |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| method | points | iterations | ms / iteration | mean ms | relative | paper | floor ms | floor relative | "
+        "floor / iteration | status |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     entries = [(f"i2c {name}", f"i2c/{name.replace(':', '')}", f"floor/{name.replace(':', '')}", name)
                for name in TIME_BACKENDS] + [(m, f"baseline/{m}", None, m) for m in ("ilqr", "me_ilqg")]
@@ -357,8 +381,11 @@ def time_summary(table: Table) -> str:
         per = row.get("time_per_iteration")
         floor_time = floor.get("time_floor")
         relative = f"{per / reference:.3f}" if per is not None and reference else ""
+        mean = row.get("time_mean_iteration")
         lines.append(
-            f"| {label} | {floor.get('points', '')} | {'' if per is None else f'{1e3 * per:.2f}'} | {relative} | "
+            f"| {label} | {floor.get('points', '')} | {row.get('iterations') or ''} | "
+            f"{'' if per is None else f'{1e3 * per:.2f}'} | {'' if mean is None else f'{1e3 * mean:.2f}'} | "
+            f"{relative} | "
             f"{PAPER_TIME[paper_key] / paper_reference:.2f} | "
             f"{'' if floor_time is None else f'{1e3 * floor_time:.3f}'} | "
             f"{f'{floor_time / reference:.4f}' if floor_time is not None and reference else ''} | "
