@@ -61,6 +61,16 @@ PROBES = {
         "rollout_mean": "fit.mean.tolist()",
         "mean_action_kl": "float(mean_action_kl)",
     },
+    "05_baselines": {
+        "costs": "costs",
+        "actions": "{name: s['actions'].tolist() for name, s in solutions.items()}",
+        "K": "{name: s['policy'].K.tolist() for name, s in solutions.items()}",
+        "k": "{name: s['policy'].k.tolist() for name, s in solutions.items()}",
+        "percentiles": "percentiles",
+        "upright": "upright",
+        "first_costs": "{name: float(s['history'][0]) for name, s in solutions.items()}",
+        "cem_options": "options['cem']",
+    },
 }
 
 
@@ -163,3 +173,53 @@ def test_covariance_control(monkeypatch):
     assert numbers["mean_action_kl"] > 100 * numbers["rollout_kl"]
     # "~5e-5 at 100 iterations" (measured 5.3e-5)
     assert numbers["pendulum_kl"][-1] == pytest.approx(5e-5, rel=0.2)
+
+
+#: The best known pendulum cost (EXTENSIONS.md section 6; tests/test_baselines.py).
+PENDULUM_BEST = 12586.49
+
+
+def test_baselines(monkeypatch):
+    numbers = run_notebook("05_baselines", monkeypatch)
+    task = i2c.tasks.make("pendulum")
+    for name, cost in numbers["costs"].items():
+        # one cost accounting: the plan's actions replayed open loop through task.transition here give the
+        # notebook's cost (the rollout is deterministic, so to round-off)
+        u = np.array(numbers["actions"][name])
+        x = np.empty((task.horizon + 1, task.dim_x))
+        x[0] = task.x0.mean
+        for t in range(task.horizon):
+            x[t + 1] = task.transition(x[t][None], u[t][None], t)[0]
+        assert cost == pytest.approx(float(task.trajectory_cost(x, u).sum()), rel=1e-12), name
+        # the percentiles are those of 100 seed-0 rollouts of the controller (K, k) on the model
+        policy = i2c.LinearGaussianPolicy(np.array(numbers["K"][name]), np.array(numbers["k"][name]),
+                                          np.broadcast_to(np.eye(task.dim_u), (task.horizon, 1, 1)).copy())
+        reference = i2c.evaluate(task, policy, rollouts=100, seed=0)
+        np.testing.assert_allclose(numbers["percentiles"][name], list(reference.percentiles.values()), rtol=1e-12,
+                                   err_msg=name)
+        upright = np.mean([task.success(x) for x in reference.states[:, -1]])
+        assert numbers["upright"][name] == pytest.approx(upright, abs=1e-12), name
+    costs = numbers["costs"]
+    # "SQP reaches the best known cost, and so do box-DDP iLQR and i2c (within 0.01 %)": measured
+    # 12,586.488 (SQP, iLQR) and 12,586.54 (i2c in fast mode)
+    assert costs["sqp"] == pytest.approx(PENDULUM_BEST, rel=1e-4)
+    assert costs["ilqr"] == pytest.approx(PENDULUM_BEST, rel=1e-4)
+    assert costs["i2c"] == pytest.approx(PENDULUM_BEST, rel=1e-4)
+    # "ME-iLQG and CEM stay well above the optimum (about 1.5x), far below the initial 40,000": measured
+    # 1.63x (fast: 50 iterations) and 1.46x; first iterates 40,400 and 40,035
+    for name in ("me_ilqg", "cem"):
+        assert 1.3 * PENDULUM_BEST < costs[name] < 1.8 * PENDULUM_BEST, name
+        assert costs[name] < 0.6 * numbers["first_costs"][name] and numbers["first_costs"][name] > 35e3, name
+    # CEM is reproducible: the same seed and options give the same action sequence, bit for bit
+    again = i2c.baselines.cem(task, seed=0, **numbers["cem_options"])
+    np.testing.assert_array_equal(again.actions, numbers["actions"]["cem"])
+    # the rollouts: "only about 60 to 75 % of the optimal controllers' rollouts end upright; the rest pay about
+    # 5.7x" (measured upright 0.58 / 0.75 / 0.58, 90th percentiles 71,615 / 71,712 / 71,615); "ME-iLQG and CEM
+    # do not swing up at all", 90th percentile within 20 % of their costs (measured upright 0.00 / 0.04)
+    percentiles = numbers["percentiles"]
+    for name in ("i2c", "ilqr", "sqp"):
+        assert 0.5 <= numbers["upright"][name] <= 0.8, name
+        assert 5.0 * PENDULUM_BEST < percentiles[name][2] < 6.5 * PENDULUM_BEST, name
+    for name in ("me_ilqg", "cem"):
+        assert numbers["upright"][name] <= 0.05, name
+        assert percentiles[name][2] < 1.2 * costs[name], name
