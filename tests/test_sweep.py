@@ -150,3 +150,25 @@ def test_bad_input_is_refused_before_any_work(quick_cells, tmp_path):
     with pytest.raises(ValueError, match="other arguments"):
         sweep.run([changed], tmp_path, scheduler="serial")
     assert json.loads(json.dumps(changed.kwargs)) == changed.kwargs
+
+
+def test_baseline_cell_on_the_linear_task_is_exact_lqr():
+    """A baseline cell's row on the linear task: one undamped iLQR iteration is plain LQR (test_baselines), so
+    its nominal cost and rollout percentiles are those of the exact LQR controller, computed here."""
+    import numpy as np
+
+    import i2c_fg as i2c
+
+    row = paper.baseline_cell("linear", "ilqr", seed=0, rollouts=20, options={"iterations": 1, "lambda_init": 0.0})
+    task = i2c.tasks.make("linear")
+    lqr = i2c.task_lqr(task)
+    x, u = lqr.rollout(task.x0.mean)
+    # 1e-9: the LQR_TOL of test_baselines.py, the Newton step's round-off against the Riccati solution
+    assert row["nominal_cost"] == pytest.approx(task.trajectory_cost(x, u).sum(), rel=1e-9)
+    assert row["planned_cost"] == pytest.approx(row["nominal_cost"], rel=1e-12)
+    policy = i2c.LinearGaussianPolicy(lqr.K, lqr.k, np.broadcast_to(np.eye(task.dim_u), (task.horizon,) + (
+        task.dim_u, task.dim_u)).copy())
+    reference = i2c.evaluate(task, policy, rollouts=20, seed=0).percentiles
+    np.testing.assert_allclose([row["p10"], row["p50"], row["p90"]], list(reference.values()), rtol=1e-9)
+    assert row["iterations"] == 1
+    assert 0.0 < row["time_per_iteration"] == row["time_mean_iteration"] <= row["time_fit"]
