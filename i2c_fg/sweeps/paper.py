@@ -45,16 +45,14 @@ from ..em import I2C
 from ..evaluate import evaluate
 from ..sweep import Cell, Sweep, Table
 
-#: Rollout (and S planning) process noise, Sigma_eta = NOISE I per step. At the tasks' own
-#: levels (the original code's 1e-5 and 1e-8) S and CE plan the same policy to within the
-#: rollouts' spread (pendulum i2c (S, E) 13,777 / 13,890 against (CE, E) 13,768 / 13,888 at
-#: the 10th / 90th percentiles). Measured on 2026-12-14 with the expert controller: pendulum
-#: at 1e-4 and 1e-3 S stops swinging up (10th percentile 46k, 63k) while CE does (13.7k,
-#: 13.3k); at 1e-2 CE's tail opens (13.1k / 72.4k) and S is tighter but higher (28.0k / 38.4k),
-#: the open- against closed-loop trade-off of the paper's table. Cart-pole at 1e-6: S 84.4k /
-#: 84.9k, CE 78.9k / 79.4k; at 1e-5 S plans 54.8k and rolls out at 418k (optimism: the plan
-#: exploits the noise). The full sweep repeats the pendulum levels (NOISE_LEVELS).
-NOISE = {"pendulum": 1e-2, "cartpole": 1e-6}
+#: Rollout (and S planning) process noise, Sigma_eta = NOISE I per step. Measured on 2026-12-15 with the
+#: current EM (Gauss-Newton polish) and the expert controller, pendulum i2c p10 / p90 (x 10^3) and success:
+#: at the task's own 1e-5 S and CE plan the same optimal swing-up (12.55 / 71.61, 58 % upright: it is on a
+#: knife edge); at 1e-4 S plans a slower, robust one (16.14 / 16.52, 93 %) while CE keeps the fragile optimum
+#: (12.57 / 78.05, 24 %), the S-against-CE trade-off of the paper's table; at 1e-3 and 1e-2 neither swings
+#: up reliably (success <= 13 %). Cart-pole at 1e-6: every method rolls out at 76.2-77.2 (the optimum's
+#: spread); the cart-pole level was not re-chosen for the current EM. NOISE_LEVELS repeats the pendulum rows.
+NOISE = {"pendulum": 1e-4, "cartpole": 1e-6}
 
 #: The paper's Table 2: 10th and 90th cost percentiles (x 10^3) over 100 rollouts.
 PAPER_TABLE = {
@@ -295,8 +293,9 @@ def table_summary(table: Table) -> str:
         f"Process noise Sigma_eta = sigma^2 I per step: pendulum {NOISE['pendulum']:g}, cart-pole "
         f"{NOISE['cartpole']:g}; S plans with it, CE without, rollouts always have it. Why these levels: at "
         "the tasks' own (pendulum 1e-5, cart-pole 1e-8) S and CE plan the same policy to within the rollouts' "
-        "spread, so the table could not separate them; at these levels they differ (the pendulum rows by "
-        "noise below show where they part). The paper does not record its noise. **The paper's numbers are "
+        "spread; on the pendulum at 1e-4 they differ most (S plans a slower, robust swing-up, CE the fragile "
+        "optimum; the rows by noise below show where they part). The cart-pole level separates nothing with the "
+        "current EM. The paper does not record its noise. **The paper's numbers are "
         "printed for reference only: different noise, code and machine, not the same experiment.**", "",
         "| task | method | ours p10 | p50 | p90 | paper p10 | paper p90 | nominal | planned | success | "
         "iterations | fit s | status |",
