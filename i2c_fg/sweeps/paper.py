@@ -11,7 +11,10 @@ methods are the paper's Table 2:
   (certainty equivalent); E / FF / FB is the control prior EM uses between iterations
   (``controller="expert" | "open_loop" | "feedback"``); the executed policy is always the
   posterior feedback controller of the last E-step;
-- SQP (CE, FF), iLQR (CE, FB), ME-iLQG (S, FB): ``i2c_fg.baselines.solve``.
+- SQP (CE, FF), iLQR (CE, FB), ME-iLQG (S, FB): ``i2c_fg.baselines.solve`` with the options of
+  BASELINE_OPTIONS. SQP executes its open-loop optimum with TV-LQR feedback about it (as the paper's
+  table note says), iLQR its box-DDP feedback controller, ME-iLQG the mean of its stochastic controller,
+  planned with the same Sigma_eta as i2c's S rows.
 
 Every method of a task sees the same rollout seed, so the percentiles are computed on common
 random numbers (the same x_0 and eta draws). Alongside: ``nominal_cost``, the noise-free
@@ -22,7 +25,10 @@ posterior's expected cost ``planned_cost`` = sum_t E_q[C_t].
 linearisation, cubature and Gauss-Hermite of degree 4 (4^7 = 16,384 points per factor and
 step), the time per iteration of iLQR and ME-iLQG, and a floor: T batched calls of the task's
 f on exactly the points each backend evaluates (counted by running it once), i.e. the
-cost of the dynamics alone. The summary divides each by iLQR's time per iteration.
+cost of the dynamics alone. A baseline's time per iteration is the median of the increments of its
+``history.time`` (so setup, e.g. building the CasADi graph, is left out, and iLQR's line search is in),
+the i2c one the median of ``history.time``; the mean is recorded beside it (``time_mean_iteration``,
+the paper's "average iteration time"). The summary divides each by iLQR's median time per iteration.
 """
 
 from __future__ import annotations
@@ -39,16 +45,14 @@ from ..em import I2C
 from ..evaluate import evaluate
 from ..sweep import Cell, Sweep, Table
 
-#: Rollout (and S planning) process noise, Sigma_eta = NOISE I per step. At the tasks' own
-#: levels (the original code's 1e-5 and 1e-8) S and CE plan the same policy to within the
-#: rollouts' spread (pendulum i2c (S, E) 13,777 / 13,890 against (CE, E) 13,768 / 13,888 at
-#: the 10th / 90th percentiles). Measured on 2026-12-14 with the expert controller: pendulum
-#: at 1e-4 and 1e-3 S stops swinging up (10th percentile 46k, 63k) while CE does (13.7k,
-#: 13.3k); at 1e-2 CE's tail opens (13.1k / 72.4k) and S is tighter but higher (28.0k / 38.4k),
-#: the open- against closed-loop trade-off of the paper's table. Cart-pole at 1e-6: S 84.4k /
-#: 84.9k, CE 78.9k / 79.4k; at 1e-5 S plans 54.8k and rolls out at 418k (optimism: the plan
-#: exploits the noise). The full sweep repeats the pendulum levels (NOISE_LEVELS).
-NOISE = {"pendulum": 1e-2, "cartpole": 1e-6}
+#: Rollout (and S planning) process noise, Sigma_eta = NOISE I per step. Measured on 2026-12-15 with the
+#: current EM (Gauss-Newton polish) and the expert controller, pendulum i2c p10 / p90 (x 10^3) and success:
+#: at the task's own 1e-5 S and CE plan the same optimal swing-up (12.55 / 71.61, 58 % upright: it is on a
+#: knife edge); at 1e-4 S plans a slower, robust one (16.14 / 16.52, 93 %) while CE keeps the fragile optimum
+#: (12.57 / 78.05, 24 %), the S-against-CE trade-off of the paper's table; at 1e-3 and 1e-2 neither swings
+#: up reliably (success <= 13 %). Cart-pole at 1e-6: every method rolls out at 76.2-77.2 (the optimum's
+#: spread); the cart-pole level was not re-chosen for the current EM. NOISE_LEVELS repeats the pendulum rows.
+NOISE = {"pendulum": 1e-4, "cartpole": 1e-6}
 
 #: The paper's Table 2: 10th and 90th cost percentiles (x 10^3) over 100 rollouts.
 PAPER_TABLE = {
@@ -74,6 +78,11 @@ I2C_METHODS = {
 }
 #: Baselines: label -> the method name of ``i2c_fg.baselines.solve``.
 BASELINES = {"SQP (CE, FF)": "sqp", "iLQR (CE, FB)": "ilqr", "ME-iLQG (S, FB)": "me_ilqg"}
+#: Baseline options by task and method (the rest are the method's defaults). iLQR on the pendulum: from
+#: the default lambda_0 = 1 it stops in a local minimum (nominal 17,320 after 200 iterations); lambda_0 =
+#: 100 damps the first steps and reaches the best known 12,586.49 from the same seed-0 guess as i2c (208
+#: iterations), as in tests/test_baselines.py. ME-iLQG: the paper's KL bounds (me_ilqg.KL_BOUNDS).
+BASELINE_OPTIONS = {"pendulum": {"ilqr": {"iterations": 300, "lambda_init": 100.0}}}
 
 TABLE_TASKS = ("pendulum", "cartpole")
 #: --quick: short horizons, few iterations and rollouts, i2c only.
@@ -144,7 +153,7 @@ def i2c_cell(task: str, controller: str, stochastic: bool, seed: int, rollouts: 
     solver = I2C(problem, controller=controller, stochastic=stochastic,
                  inference=None if inference is None else backend(inference))
     start = time.perf_counter()
-    result = solver.fit(iterations=iterations, refine=refine, polish=0)  # the paper's i2c: EM alone
+    result = solver.fit(iterations=iterations, refine=refine)  # the default fit, polish included
     elapsed = time.perf_counter() - start
     return {"planned_cost": float(result.posterior.total_cost), **rollout_stats(problem, result.policy, rollouts, seed),
             "iterations": result.history.iterations, "time_fit": elapsed,
@@ -162,8 +171,17 @@ def baseline_cell(task: str, method: str, seed: int, rollouts: int, noise: float
     start = time.perf_counter()
     result = baselines.solve(method, problem, seed=seed, **(options or {}))
     elapsed = time.perf_counter() - start
-    return {**rollout_stats(problem, result.policy, rollouts, seed), "iterations": int(result.iterations),
-            "time_fit": elapsed, "time_per_iteration": elapsed / max(int(result.iterations), 1)}
+    return {"planned_cost": float(result.cost), **rollout_stats(problem, result.policy, rollouts, seed),
+            "iterations": int(result.iterations), "converged": bool(result.converged), "time_fit": elapsed,
+            **_iteration_times(result.history.time)}
+
+
+def _iteration_times(cumulative: np.ndarray) -> dict[str, float]:
+    """Median and mean wall time per iteration from a baseline's cumulative history.time [n]."""
+    steps = np.diff(np.r_[0.0, cumulative])
+    if steps.size == 0:
+        return {"time_per_iteration": float("nan"), "time_mean_iteration": float("nan")}
+    return {"time_per_iteration": float(np.median(steps)), "time_mean_iteration": float(steps.mean())}
 
 
 def i2c_time_cell(task: str, inference: str, iterations: int, seed: int, horizon: int | None = None) -> dict:
@@ -171,7 +189,8 @@ def i2c_time_cell(task: str, inference: str, iterations: int, seed: int, horizon
     problem = make_task(task, seed=seed, horizon=horizon)
     result = I2C(problem, inference=backend(inference)).fit(iterations=iterations, refine=0, polish=0)
     return {"planned_cost": float(result.posterior.total_cost), "iterations": result.history.iterations,
-            "time_per_iteration": statistics.median(result.history.time.tolist())}
+            "time_per_iteration": statistics.median(result.history.time.tolist()),
+            "time_mean_iteration": float(np.mean(result.history.time))}
 
 
 def baseline_time_cell(task: str, method: str, seed: int, horizon: int | None = None,
@@ -183,7 +202,8 @@ def baseline_time_cell(task: str, method: str, seed: int, horizon: int | None = 
     start = time.perf_counter()
     result = baselines.solve(method, problem, seed=seed, **(options or {}))
     elapsed = time.perf_counter() - start
-    return {"iterations": int(result.iterations), "time_per_iteration": elapsed / max(int(result.iterations), 1)}
+    return {"planned_cost": float(result.cost), "iterations": int(result.iterations), "time_fit": elapsed,
+            **_iteration_times(result.history.time)}
 
 
 def floor_cell(task: str, inference: str, seed: int, horizon: int | None = None, repeats: int = 5) -> dict:
@@ -241,8 +261,9 @@ def table_cells(quick: bool = False) -> list[Cell]:
         if quick:
             continue
         for label, method in BASELINES.items():
+            options = BASELINE_OPTIONS.get(task, {}).get(method)
             cells.append(Cell(f"{task}/{_slug(label)}", "i2c_fg.sweeps.paper:baseline_cell",
-                              {**common, "method": method}))
+                              {**common, "method": method, **({"options": options} if options else {})}))
     if not quick:
         for noise in NOISE_LEVELS:
             for label in ("i2c (S, E)", "i2c (CE, E)"):
@@ -272,8 +293,9 @@ def table_summary(table: Table) -> str:
         f"Process noise Sigma_eta = sigma^2 I per step: pendulum {NOISE['pendulum']:g}, cart-pole "
         f"{NOISE['cartpole']:g}; S plans with it, CE without, rollouts always have it. Why these levels: at "
         "the tasks' own (pendulum 1e-5, cart-pole 1e-8) S and CE plan the same policy to within the rollouts' "
-        "spread, so the table could not separate them; at these levels they differ (the pendulum rows by "
-        "noise below show where they part). The paper does not record its noise. **The paper's numbers are "
+        "spread; on the pendulum at 1e-4 they differ most (S plans a slower, robust swing-up, CE the fragile "
+        "optimum; the rows by noise below show where they part). The cart-pole level separates nothing with the "
+        "current EM. The paper does not record its noise. **The paper's numbers are "
         "printed for reference only: different noise, code and machine, not the same experiment.**", "",
         "| task | method | ours p10 | p50 | p90 | paper p10 | paper p90 | nominal | planned | success | "
         "iterations | fit s | status |",
@@ -337,15 +359,16 @@ def time_summary(table: Table) -> str:
         paper_reference = PAPER_TIME["linearize"]
     lines = [
         "# paper-time: double cart-pole, time per iteration", "",
-        f"Median wall time of one EM iteration (i2c) or mean time per iteration (baselines), and the dynamics "
-        f"floor (T batched calls of f on the backend's own number of points, fastest of 5), relative to "
-        f"{reference_name}. The paper's ratios are relative to iLQR"
+        f"Median wall time of one iteration (EM for i2c; backward pass, line search and rollout for the "
+        f"baselines; mean beside it) and the dynamics floor (T batched calls of f on the backend's own number "
+        f"of points, fastest of 5), relative to {reference_name}'s median. The paper's ratios (averages) are "
+        f"relative to iLQR"
         + ("" if reference_name == "iLQR" else f", divided here by its linearised i2c's {paper_reference}")
         + ". Wall times depend on what else the cores run (run with --workers 1 on a quiet machine for "
         "timing); the paper's ratios are from other code and another machine, not the same experiment.", "",
-        "| method | points | ms / iteration | relative | paper | floor ms | floor relative | floor / iteration | "
-        "status |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| method | points | iterations | ms / iteration | mean ms | relative | paper | floor ms | floor relative | "
+        "floor / iteration | status |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     entries = [(f"i2c {name}", f"i2c/{name.replace(':', '')}", f"floor/{name.replace(':', '')}", name)
                for name in TIME_BACKENDS] + [(m, f"baseline/{m}", None, m) for m in ("ilqr", "me_ilqg")]
@@ -357,8 +380,11 @@ def time_summary(table: Table) -> str:
         per = row.get("time_per_iteration")
         floor_time = floor.get("time_floor")
         relative = f"{per / reference:.3f}" if per is not None and reference else ""
+        mean = row.get("time_mean_iteration")
         lines.append(
-            f"| {label} | {floor.get('points', '')} | {'' if per is None else f'{1e3 * per:.2f}'} | {relative} | "
+            f"| {label} | {floor.get('points', '')} | {row.get('iterations') or ''} | "
+            f"{'' if per is None else f'{1e3 * per:.2f}'} | {'' if mean is None else f'{1e3 * mean:.2f}'} | "
+            f"{relative} | "
             f"{PAPER_TIME[paper_key] / paper_reference:.2f} | "
             f"{'' if floor_time is None else f'{1e3 * floor_time:.3f}'} | "
             f"{f'{floor_time / reference:.4f}' if floor_time is not None and reference else ''} | "
