@@ -17,11 +17,14 @@ Start x_0 ~ N([0, pi, 0, 0], 1e-5 I); process noise 1e-8 I.
 Cost z = [x, sin theta, cos theta, xdot, thetadot, u] -> [0, 0, 1, 0, 0, 0],
 Theta = diag(1, 1, 100, 10, 1, 1); terminal on the first five with the same weights.
 
-Recommended settings (measured in ``benchmarks/swing_up.py``): cubature, closed-form
-alpha from 1/80, the expert controller with Sigma_u = 3 for 100 iterations, then 10
-refining feedback iterations. The original configuration's Sigma_u = 1 plans 84,357
-against 79,362 with Sigma_u = 3 (the prior's variance is posterior policy iteration's
-step size).
+Recommended settings: cubature, closed-form alpha from 1/80, the expert controller with
+Sigma_u = 3 for 20 iterations, up to 10 refining feedback iterations, then the Gauss-Newton
+polish (``i2c_fg.converge``). EM finds the swing-up basin within 10 % of the best known cost
+by its 9th iteration and the polish converges from there: the default fit's rollout is the best
+known 76,617.14 for the seeds 0 to 3 in 0.9 - 1.3 s (``benchmarks/time_to_solution.py``;
+100 EM iterations reach the same in 2.6 - 3.1 s). Without the polish, Sigma_u = 3 plans
+79,362 after 100 iterations against 84,357 with the original Sigma_u = 1 (the prior's variance
+is posterior policy iteration's step size).
 
 Example::
 
@@ -59,5 +62,5 @@ def make(horizon: int = 500, params: PoleChainParams = PARAMS, seed: int = 0, in
         terminal_features=chain_terminal_features, terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 0.0]),
         terminal_weight=np.diag(weights),
         settings={"inference": "cubature", "alpha": 1.0 / 80.0, "alpha_update": "closed_form",
-                  "controller": "expert", "sigma_u": 3.0, "iterations": 100, "refine": 10, "polish": 100},
+                  "controller": "expert", "sigma_u": 3.0, "iterations": 20, "refine": 10, "polish": 100},
         seed=seed)
