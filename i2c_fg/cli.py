@@ -34,6 +34,7 @@ import shutil
 import signal
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -572,6 +573,7 @@ def main(argv: list[str] | None = None) -> int:
             print("i2c-fg: interrupted", file=sys.stderr)
             return EXIT_INTERRUPTED
     args = _parser().parse_args(argv)
+    interrupted, restore = _watch_interrupts()
     try:
         if args.command == "tasks":
             list_tasks()
@@ -589,6 +591,30 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("i2c-fg: interrupted; nothing written", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Exception:
+        # a Ctrl-C that lands inside a library's own Python machinery (numba's dispatch of a compiled call
+        # turns it into a TypeError, measured) is still an interruption, not a crash
+        if interrupted():
+            print("i2c-fg: interrupted; nothing written", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        raise
+    finally:
+        restore()
+
+
+def _watch_interrupts():
+    """Install a SIGINT handler that remembers the interrupt (then raises KeyboardInterrupt as usual);
+    returns (whether one came, a function restoring the previous handler)."""
+    seen = []
+
+    def handler(signum, frame):
+        seen.append(signum)
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        return (lambda: False), (lambda: None)
+    previous = signal.signal(signal.SIGINT, handler)
+    return (lambda: bool(seen)), (lambda: signal.signal(signal.SIGINT, previous))
 
 
 if __name__ == "__main__":
