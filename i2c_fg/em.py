@@ -291,7 +291,7 @@ class I2C:
             raise ValueError(f"beta must be a schedule beta(iteration) -> float (e.g. "
                              f"i2c_fg.covariance.HarmonicBeta()), got {type(beta).__name__}")
         self.beta = beta
-        self.prior = _initial_prior(task, control_prior)
+        self.prior = initial_prior(task, control_prior)
         self.graph = ControlGraph.from_task(task, self.prior, self.alpha, stochastic=stochastic)
 
     def fit(self, iterations: int | None = None, progress: bool = False, tol: float | None = None,
@@ -487,7 +487,9 @@ def default_beta(task: Task) -> BetaSchedule:
     return FixedBeta(0.0) if exact else HarmonicBeta()
 
 
-def _initial_prior(task, control_prior) -> LinearGaussianPolicy:
+def initial_prior(task, control_prior) -> LinearGaussianPolicy:
+    """The control prior over the whole task (T steps) from None (N(0, I)), a Gaussian N(mu_u, Sigma_u) or a
+    LinearGaussianPolicy of the task's horizon and dimensions (validated)."""
     T, dx, du = task.horizon, task.dim_x, task.dim_u
     if control_prior is None:
         return LinearGaussianPolicy.open_loop(np.zeros(du), np.eye(du), T, dx)

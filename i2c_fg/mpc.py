@@ -60,7 +60,7 @@ import numpy as np
 from . import _checks, tasks
 from .baselines import ilqr
 from .em import CONTROLLERS as PRIOR_UPDATES
-from .em import CalibratedAlpha
+from .em import CalibratedAlpha, initial_prior
 from .estep import Posterior, estep
 from .estimation import KalmanFilter, check_sensor
 from .gaussian import Gaussian, psd_root
@@ -151,24 +151,6 @@ def _scores(task: Task) -> tuple[Callable[[Array, Array], float], Callable[[Arra
     return cost, success, False
 
 
-def _task_prior(task: Task, control_prior) -> LinearGaussianPolicy:
-    """The control prior over the whole task (T steps) from a Gaussian N(mu_u, Sigma_u) or a policy."""
-    T, dx, du = task.horizon, task.dim_x, task.dim_u
-    if control_prior is None:
-        return LinearGaussianPolicy.open_loop(np.zeros(du), np.eye(du), T, dx)
-    if isinstance(control_prior, Gaussian):
-        if control_prior.dim != du:
-            raise ValueError(f"control_prior must have dimension du = {du}, got {control_prior.dim}")
-        _checks.symmetric_psd("control_prior cov", control_prior.cov, definite=True)
-        return LinearGaussianPolicy.open_loop(control_prior.mean, control_prior.cov, T, dx)
-    if isinstance(control_prior, LinearGaussianPolicy):
-        if (control_prior.horizon, control_prior.dim_u, control_prior.dim_x) != (T, du, dx):
-            raise ValueError(f"control_prior must have horizon {T}, dim_u {du}, dim_x {dx}, got "
-                             f"{control_prior.horizon}, {control_prior.dim_u}, {control_prior.dim_x}")
-        return control_prior
-    raise ValueError(f"control_prior must be a Gaussian or a LinearGaussianPolicy, got {type(control_prior).__name__}")
-
-
 def _steps(policy: LinearGaussianPolicy, index: Array) -> LinearGaussianPolicy:
     return LinearGaussianPolicy(policy.K[index], policy.k[index], policy.cov[index])
 
@@ -246,7 +228,7 @@ class MPC:
         object.__setattr__(self, "alpha", _checks.positive_float(
             "alpha", settings.alpha if self.alpha is None else self.alpha))
         prior = settings.control_prior if self.control_prior is None else self.control_prior
-        object.__setattr__(self, "control_prior", _task_prior(task, prior))
+        object.__setattr__(self, "control_prior", initial_prior(task, prior))
         object.__setattr__(self, "ilqr_cost_scale", _checks.positive_float("ilqr_cost_scale", self.ilqr_cost_scale))
         object.__setattr__(self, "ilqr_options", dict(self.ilqr_options or {}))
         if self.observation == "partial":

@@ -69,7 +69,24 @@ class Plant(Protocol):
     def render(self) -> np.ndarray: ...
 
 
-class PyBulletPlant:
+class _Client:
+    """Owns one PyBullet DIRECT client (``self.client``) and closes it once."""
+
+    client: int | None = None
+
+    def close(self) -> None:
+        if self.client is not None and pybullet.isConnected(self.client):
+            pybullet.disconnect(self.client)
+        self.client = None
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+class PyBulletPlant(_Client):
     """A cart-pole chain (PoleChainParams) in PyBullet.
 
     motors_off / damping_off: apply the configuration that makes the plant match the
@@ -135,16 +152,6 @@ class PyBulletPlant:
                                                    physicsClientId=self.client)
         return np.reshape(np.asarray(rgba, dtype=np.uint8), (height, width, 4))[:, :, :3]
 
-    def close(self) -> None:
-        if self.client is not None and pybullet.isConnected(self.client):
-            pybullet.disconnect(self.client)
-        self.client = None
-
-    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order
-        try:
-            self.close()
-        except Exception:
-            pass
 
 
 class PyBulletDynamics:
@@ -201,7 +208,7 @@ class PyBulletDynamics:
         self.client = None
 
 
-class QuadcopterPlant:
+class QuadcopterPlant(_Client):
     """The planar quadcopter (QuadcopterParams) in PyBullet.
 
     Joints x (prismatic), z (prismatic) and psi (about -y), so the joint state is the task's
@@ -276,16 +283,6 @@ class QuadcopterPlant:
                                                    physicsClientId=self.client)
         return np.reshape(np.asarray(rgba, dtype=np.uint8), (height, width, 4))[:, :, :3]
 
-    def close(self) -> None:
-        if self.client is not None and pybullet.isConnected(self.client):
-            pybullet.disconnect(self.client)
-        self.client = None
-
-    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order
-        try:
-            self.close()
-        except Exception:
-            pass
 
 
 #: The plant class of each parameter type.
