@@ -51,14 +51,12 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import U, X
 
+from .gaussian import whitener
 from .policy import LinearGaussianPolicy
 from .problem import Task
 
 __all__ = ["control_error", "cost_error", "dynamics_error", "nonlinear_factor_graph"]
 
-#: Eigenvalues of a cost weight Theta_t at or below this fraction of its largest are dropped
-#: from the whitening E_t (the weight's null space carries no cost).
-RANK_TOL = 1e-12
 #: Eigenvalues of Sigma_eta,t at or below this fraction of max(1, largest) are exact zeros (hard constraints).
 NOISE_TOL = 1e-14
 #: GTSAM's penalty weight mu of a hard constraint in ``error`` (its default; elimination ignores it).
@@ -114,13 +112,13 @@ def nonlinear_factor_graph(task: Task, prior: LinearGaussianPolicy, alpha: float
                                      partial(control_error, prior.K[t], prior.k[t])))
         rotation, model = _dynamics_noise(noise[t])
         graph.add(gtsam.CustomFactor(model, [X(t), U(t), X(t + 1)], partial(dynamics_error, steps[t], rotation)))
-        E = _whitener(weights[t])
+        E = whitener(weights[t]).E
         if E.shape[0] > 0:
             features = None if h is None else partial(_stage_features, h, dx)
             graph.add(_cost_factor([X(t), U(t)], E, targets[t], features, alpha))
     cost = task.cost
     if cost.has_terminal:
-        E = _whitener(cost.terminal_weight)
+        E = whitener(cost.terminal_weight).E
         if E.shape[0] > 0:
             graph.add(_cost_factor([X(T)], E, cost.terminal_target, cost.terminal_h, alpha))
 
@@ -253,13 +251,6 @@ def _dynamics_noise(Sigma: np.ndarray) -> tuple[np.ndarray | None, gtsam.noiseMo
         return None, gtsam.noiseModel.Gaussian.Covariance(np.ascontiguousarray(Sigma, dtype=np.float64))
     sigmas = np.where(zero, 0.0, np.sqrt(np.maximum(lam, 0.0)))
     return np.ascontiguousarray(V.T), gtsam.noiseModel.Constrained.MixedSigmas(PENALTY_MU, sigmas)
-
-
-def _whitener(Theta: np.ndarray) -> np.ndarray:
-    """E [r, dz] with E^T E = Theta over the eigenvalues above RANK_TOL * max (r = numerical rank)."""
-    lam, V = np.linalg.eigh(0.5 * (Theta + Theta.T))
-    keep = lam > RANK_TOL * float(lam[-1]) if lam[-1] > 0 else np.zeros(lam.shape[0], dtype=bool)
-    return np.ascontiguousarray(np.sqrt(lam[keep])[:, None] * V[:, keep].T)
 
 
 def _cost_factor(keys: list[int], E: np.ndarray, target: np.ndarray, features, alpha: float) -> gtsam.CustomFactor:

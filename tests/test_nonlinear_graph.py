@@ -30,6 +30,7 @@ from scipy.stats import multivariate_normal
 
 import i2c_fg as i2c
 from i2c_fg.estep import estep
+from i2c_fg.factors import DynamicsFactor
 from i2c_fg.graph import ControlGraph
 from i2c_fg.nonlinear_graph import nonlinear_factor_graph
 from i2c_fg.tasks import pendulum
@@ -403,3 +404,28 @@ def test_bad_input_names_the_argument():
         nonlinear_factor_graph(task, good, 1.0, initial=np.zeros((11, 2)))
     with pytest.raises(ValueError, match="task must be an i2c_fg.Task"):
         nonlinear_factor_graph("pendulum", good, 1.0)
+
+
+def test_gtsam_linearises_the_dynamics_on_its_own_as_the_estep_does():
+    """GTSAM's own linearisation of the dynamics CustomFactor (from the quadcopter's analytic Jacobian)
+    equals the E-step's statistical linearisation by cubature at a nearly deterministic belief, which uses
+    nothing but evaluations of f at the sigma points: two independent routes to d f / d [x, u]."""
+    task = i2c.tasks.make("quadcopter", horizon=10)
+    graph, values = nonlinear_factor_graph(task, task.settings.control_prior, 1.0)
+    linear = graph.linearize(values)
+    dynamics = DynamicsFactor.from_task(task)
+    checked = 0
+    for i in range(linear.size()):
+        factor = linear.at(i)
+        keys = list(factor.keys())
+        if len(keys) != 3:
+            continue
+        t = gtsam.Symbol(keys[0]).index()
+        A = factor.getA()  # whitened [A_x(t), A_u(t), A_x(t+1)] = W [-F_x, -F_u, I]
+        A_x, A_u, A_next = A[:, :6], A[:, 6:8], A[:, 8:]
+        F_gtsam = -np.linalg.solve(A_next, np.hstack([A_x, A_u]))
+        tau = np.concatenate([values.atVector(X(t)), values.atVector(U(t))])
+        F_estep = dynamics.linear_at(t, tau, 1e-10 * np.eye(8), i2c.Cubature()).H
+        np.testing.assert_allclose(F_estep, F_gtsam, rtol=1e-6, atol=1e-6)
+        checked += 1
+    assert checked == task.horizon
