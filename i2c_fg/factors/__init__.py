@@ -12,6 +12,8 @@ from .control import ControlPriorFactor
 from .cost import CostFactor
 from .dynamics import DynamicsFactor
 from .initial import InitialStateFactor
+from .measurement import SensorFactor
 
 __all__ = ["ControlPriorFactor", "CostFactor", "DynamicsFactor", "FactorFamily", "InitialStateFactor", "Keys",
+           "SensorFactor",
            "WhitenedMeasurement", "jacobian_factor", "to_gtsam"]
