@@ -273,7 +273,7 @@ def solve(args) -> dict:
     print(_plan(task, solver, iterations, refine, args.tol, args.max_time, args.polish), flush=True)
     polish = args.polish if args.polish is not None else task.settings.polish
     fit_args = {"iterations": iterations, "refine": refine, "tol": args.tol, "progress": not args.quiet,
-                "polish": polish}
+                "polish": polish, "callback": _raise_if_interrupted}
     if args.max_time is not None:
         fit_args["max_time"] = args.max_time
     try:
@@ -602,10 +602,21 @@ def main(argv: list[str] | None = None) -> int:
         restore()
 
 
+#: Set by the SIGINT handler of ``main``: an interrupt that a library swallowed (numba's dispatch can, seen in a
+#: clean-clone run) is raised again at the next iteration.
+_INTERRUPTS: list[int] = []
+
+
+def _raise_if_interrupted(*_) -> None:
+    if _INTERRUPTS:
+        raise KeyboardInterrupt
+
+
 def _watch_interrupts():
     """Install a SIGINT handler that remembers the interrupt (then raises KeyboardInterrupt as usual);
     returns (whether one came, a function restoring the previous handler)."""
-    seen = []
+    seen = _INTERRUPTS
+    seen.clear()
 
     def handler(signum, frame):
         seen.append(signum)
