@@ -13,7 +13,8 @@ import time
 import i2c_fg as i2c
 from i2c_fg import baselines
 
-BEST = {"pendulum": 12586.49, "cartpole": 76617.14, "double_cartpole": 28.3735}  # EXTENSIONS.md section 6
+#: best known costs: CasADi + IPOPT multiple shooting on this library's task definitions
+BEST = {"pendulum": 12586.49, "cartpole": 76617.14, "double_cartpole": 28.3735}
 RUNS = [
     ("ilqr", {"lambda_init": 1.0}),
     ("ilqr", {"lambda_init": 100.0}),

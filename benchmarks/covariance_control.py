@@ -2,7 +2,7 @@
 
     python benchmarks/covariance_control.py        (needs the bench extra: cvxpy)
 
-Problem L (EXTENSIONS 1, ``tasks.make("linear_covariance")``): steer x_T to N(mu*, Sigma*) with minimum
+The paper's unstable linear problem (``tasks.make("linear_covariance")``): steer x_T to N(mu*, Sigma*) with minimum
 expected energy E sum_t u_t^T R u_t. The reference is the discrete-time minimum-energy covariance steering
 problem with deterministic linear feedback u_t = v_t + K_t (x_t - mu_t), convex after the substitution
 U_t = K_t Sigma_t (Okamoto, Goldshtein & Tsiotras, IEEE L-CSS 2018): the mean part is least norm

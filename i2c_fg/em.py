@@ -482,7 +482,7 @@ def default_beta(task: Task) -> BetaSchedule:
     """The terminal distribution's schedule when none is given: beta = 0 (the target itself) when the
     dynamics are affine without action limits, since the E-step is then exact and EM only has to repeat it
     until both boundaries hold; otherwise the harmonic annealing beta_i = 1 / i (the robust choice of
-    EXTENSIONS 1: beta = 0 at once diverges on the pendulum)."""
+    measured: beta = 0 at once diverges on the pendulum)."""
     exact = task.dynamics.affine(task.horizon) is not None and task.action_limits is None
     return FixedBeta(0.0) if exact else HarmonicBeta()
 

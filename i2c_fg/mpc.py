@@ -11,8 +11,8 @@ where x*[s] is the state part of the stage target z*[s] (the reference moves wit
 task's terminal target when t + H >= T or when the features are not z = [x; u]. Its dynamics are the task's
 (time-invariant) dynamics, its cost factors all carry the window's one alpha.
 
-i2c (EXTENSIONS 2). Start (t = 0): alpha_0 = closed form under the simulated prior (the control prior
-propagated through the model without the cost); W EM iterations at alpha_0 (E-step, then the prior update:
+i2c (the paper's MPC section, the research code's schedule). Start (t = 0): alpha_0 = closed form under
+the simulated prior (the control prior propagated through the model without the cost); W EM iterations at alpha_0 (E-step, then the prior update:
 open loop keeps the posterior u-marginals, feedback the posterior conditionals p(u_t | x_t)); then
 alpha = closed form under the propagation of the prior W iterations produced (for open loop a joint with
 Cov(x, u) = 0, consistent and PSD), frozen from then on. Every step t:
@@ -81,7 +81,8 @@ APPLIED = ("conditional", "smoothed")
 PLANTS = ("model", "pybullet")
 CALIBRATIONS = ("closed_form", "none")
 
-#: Window H, sweeps per step n, warm-start iterations W and the alpha calibration by task name (EXTENSIONS 2; the
+#: Window H, sweeps per step n, warm-start iterations W and the alpha calibration by task name (the research
+#: code's configuration; the
 #: cart-pole's: ours). The quadcopter keeps its alpha = 1: the closed-form calibration (measured: 0.0066 under the
 #: simulated prior, 0.085 after the warm start) is dominated by the first window's unavoidable tracking error and
 #: leaves the plan at the tight hover prior (Sigma_u = 0.01 I): the episode costs 39,000 and never flips.
@@ -89,7 +90,7 @@ DEFAULTS: Mapping[str, Mapping[str, int]] = {
     "quadcopter": {**quadcopter.MPC, "calibration": "none"},
     "cartpole": {"window": 100, "sweeps": 1, "warm_start": 100},
 }
-#: The quadcopter's iLQR weights were the task's / 1e3 (EXTENSIONS 5).
+#: The quadcopter's iLQR weights were the task's / 1e3 (the research code's iLQR-MPC).
 ILQR_COST_SCALE = 1e-3
 
 

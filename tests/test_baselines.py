@@ -14,7 +14,7 @@ from i2c_fg import baselines
 from i2c_fg.baselines import _common
 from i2c_fg.tasks import pendulum as pendulum_module
 
-#: Best known pendulum cost (EXTENSIONS.md section 6, CasADi + IPOPT on this library's task).
+#: Best known pendulum cost (CasADi + IPOPT multiple shooting on this library's task).
 PENDULUM_BEST = 12586.49
 #: One iLQR iteration on a linear-quadratic task is the LQR solution up to rounding of the two recursions.
 LQR_TOL = 1e-9

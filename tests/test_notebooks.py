@@ -186,10 +186,10 @@ def test_covariance_control(monkeypatch):
     result = i2c.I2C(task).fit()
     kl = kl_gaussian(closed_loop(task, result.policy).terminal, task.terminal_distribution)
     assert numbers["linear_kl"] == pytest.approx(kl, rel=1e-6, abs=1e-14)
-    # "from about 0.6 after one iteration to round-off (~1e-14) after 15" (EXTENSIONS 1: 0.59, 8e-15)
+    # "from about 0.6 after one iteration to round-off (~1e-14) after 15" (computed independently: 0.59, 8e-15)
     history = numbers["linear_history_kl"]
     assert len(history) == 15 and history[0] == pytest.approx(0.59, abs=0.01) and history[-1] < 1e-13
-    # the pendulum in fast mode: 100 iterations, the goal on 2,000 rollouts (measured 6.0e-3),
+    # the pendulum in fast mode: 100 iterations, the goal KL <= 0.05 on 2,000 rollouts (measured 6.0e-3),
     # the mean inside one target std (0.032), the mean action far off (text: orders of magnitude)
     assert numbers["pendulum_iterations"] == 100
     assert numbers["rollout_kl"] <= 0.05
@@ -199,7 +199,7 @@ def test_covariance_control(monkeypatch):
     assert numbers["pendulum_kl"][-1] == pytest.approx(5e-5, rel=0.2)
 
 
-#: The best known pendulum cost (EXTENSIONS.md section 6; tests/test_baselines.py).
+#: The best known pendulum cost (CasADi + IPOPT multiple shooting; tests/test_baselines.py).
 PENDULUM_BEST = 12586.49
 
 

@@ -41,7 +41,7 @@ def _central_differences(f, z, step=FD_STEP):
 def test_parameters_match_the_box2d_body():
     assert P.mass == 2.1333 and P.arm == 0.8 and P.dt == 0.1 and P.thrust_limits == (0.0, 30.0)
     assert P.inertia == pytest.approx(2.1333 * (1.6**2 + 0.2667**2) / 12, rel=1e-15)
-    # 0.4678 in EXTENSIONS is the density-5 mass 5 * 1.6 * 0.2667 = 2.1336; with m = 2.1333 it is 0.46775
+    # the quoted 0.4678 is the density-5 mass 5 * 1.6 * 0.2667 = 2.1336; with m = 2.1333 it is 0.46775
     assert P.inertia == pytest.approx(0.4678, abs=1e-4)
     assert P.hover_thrust == pytest.approx(10.464, abs=1e-3)
 

@@ -204,7 +204,8 @@ def propagation(quick: bool) -> list[dict]:
 # ---- part 3 and 4: control -----------------------------------------------------------------------------------
 
 def paper_prior(task):
-    """The paper's shared control prior for the double cart-pole: N(0.01 randn, 1) (REFERENCE.md section 7)."""
+    """The paper's shared control prior for the double cart-pole: N(0.01 randn, 1) (the original research
+    code's configuration)."""
     from ..policy import LinearGaussianPolicy
 
     mu_u = task.settings.control_prior.k

@@ -311,7 +311,7 @@ ANGLE_TOL = 0.3
 INFERENCE = "cubature"
 ALPHA = 1.0
 SIGMA_U = 0.01
-#: MPC (EXTENSIONS 2): window H, sweeps per step, warm-start EM iterations.
+#: MPC (the original research code's configuration): window H, sweeps per step, warm-start EM iterations.
 MPC = MappingProxyType({"window": 10, "sweeps": 2, "warm_start": 25})
 
 
