@@ -150,11 +150,6 @@ class Forward(NamedTuple):
 
 # --- the typed steps (compiled: i2c_fg.kernels; the sweeps below call them) -----------------------
 
-def condition_on_prior(m: np.ndarray, P: np.ndarray, lin: LinearGaussian) -> tuple[np.ndarray, np.ndarray]:
-    """Joint of tau = [x; u] from x ~ N(m, P) and u = K x + k + N(0, Sigma): (mu [d], C [d, d])."""
-    return kernels.condition_on_prior(m, P, *lin)
-
-
 def condition_on_measurement(mu: np.ndarray, C: np.ndarray, moments, target: np.ndarray, R: np.ndarray, t: int,
                              what: str):
     """Kalman update of N(mu, C) on target = g(v) + N(0, R) with moments (mu_y, S_y, C_vy) of g.
@@ -172,11 +167,6 @@ def predict(moments, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     """x' = g(tau) + N(0, Q) with moments (mu_y, S_y, C_tau_y): (m', P', Cov(x', tau)); P' is checked
     for positive definiteness by the caller (``info`` of :func:`i2c_fg.kernels.predict`)."""
     return kernels.predict(*moments, Q)[:3]
-
-
-def affine_moments(lin: LinearGaussian, mu: np.ndarray, C: np.ndarray):
-    """Exact moments of y = H v + b + N(0, Omega) under N(mu, C)."""
-    return kernels.affine_moments(*lin, mu, C)
 
 
 def _not_pd(what: str, M: np.ndarray, t: int) -> NumericalError:
@@ -525,17 +515,6 @@ class Smoothed(NamedTuple):
     cov: np.ndarray
     terminal: Gaussian
     controller: LinearGaussianPolicy
-
-
-def _whitened_rows(lin: LinearGaussian, target: np.ndarray, cov: np.ndarray, t: int, what: str):
-    """W H and W (target - b) with W = chol(cov)^-1: a measurement's rows in square-root information form."""
-    L, info = lapack.dpotrf(cov, lower=1, clean=1)
-    if info != 0:
-        raise _not_pd(f"{what} factor covariance", cov, t)
-    # numpy's solve, not scipy's solve_triangular: per call on tiny matrices the latter costs ~30 us on one
-    # BLAS thread and milliseconds with several (measured); LU of a triangular matrix is as accurate
-    W = np.linalg.solve(L, np.column_stack([lin.H, target - lin.b]))
-    return W[:, :-1], W[:, -1]
 
 
 def _whitened_stack(H: np.ndarray, rhs: np.ndarray, cov: np.ndarray, steps, what: str):

@@ -12,8 +12,9 @@ task's terminal target when t + H >= T or when the features are not z = [x; u]. 
 (time-invariant) dynamics, its cost factors all carry the window's one alpha.
 
 i2c (the paper's MPC section, the research code's schedule). Start (t = 0): alpha_0 = closed form under
-the simulated prior (the control prior propagated through the model without the cost); W EM iterations at alpha_0 (E-step, then the prior update:
-open loop keeps the posterior u-marginals, feedback the posterior conditionals p(u_t | x_t)); then
+the simulated prior (the control prior propagated through the model without the cost); W EM iterations at
+alpha_0 (E-step, then the prior update: open loop keeps the posterior u-marginals, feedback the posterior
+conditionals p(u_t | x_t)); then
 alpha = closed form under the propagation of the prior W iterations produced (for open loop a joint with
 Cov(x, u) = 0, consistent and PSD), frozen from then on. Every step t:
 

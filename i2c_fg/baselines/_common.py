@@ -41,6 +41,7 @@ from .. import _checks
 from ..gaussian import NotPositiveDefinite, cho_solve, cholesky, psd_solve_batched, symmetrize
 from ..policy import LinearGaussianPolicy
 from ..problem import Task
+from ..rollout import rollout as shared_rollout
 
 Array = np.ndarray
 
@@ -133,16 +134,10 @@ def initial_guess(task: Task, seed: int, initial_actions: Array | None) -> Array
 # ---- rollouts ------------------------------------------------------------------------------------------------
 
 def rollout(task: Task, x0: Array, controller: Callable[[int, Array], Array]) -> tuple[Array, Array]:
-    """Noise-free batched rollout: x0 [N, dx], controller(t, x [N, dx]) -> commanded u [N, du].
-
-    One ``task.transition`` call per time step for the whole batch. Returns x [N, T+1, dx], u [N, T, du]."""
-    T, dx, du = task.horizon, task.dim_x, task.dim_u
-    N = x0.shape[0]
-    x, u = np.empty((N, T + 1, dx)), np.empty((N, T, du))
-    x[:, 0] = x0
-    for t in range(T):
-        u[:, t] = controller(t, x[:, t])
-        x[:, t + 1] = task.transition(x[:, t], u[:, t], t)
+    """Noise-free batched rollout: x0 [N, dx], controller(t, x [N, dx]) -> commanded u [N, du], through the
+    library's one rollout (one ``task.transition`` call per time step for the whole batch).
+    Returns x [N, T+1, dx], u [N, T, du]."""
+    x, u = shared_rollout(task, controller, x0)
     return x, u
 
 
