@@ -197,16 +197,6 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
         return _forward(graph, backend, condition)
 
 
-def _contiguous(*arrays):
-    """float64, C-contiguous and writeable (the kernels' one array type: every other layout would be
-    another compiled specialisation)."""
-    out = []
-    for a in arrays:
-        a = np.ascontiguousarray(a, dtype=np.float64)
-        out.append(a if a.flags.writeable else a.copy())
-    return tuple(out)
-
-
 class _ControlArrays(NamedTuple):
     """A control prior as stacked arrays for the kernels: the affine (K, k, Sigma) when ``expert`` is
     False, else the expert mixture's parts (closed loop K, k, Sigma_pi; open loop mu_u, Sigma_u; the
@@ -225,13 +215,13 @@ class _ControlArrays(NamedTuple):
 def _control_arrays(family) -> _ControlArrays | None:
     """The control family's stacked arrays, or None for a prior the kernels do not know (formed in Python)."""
     if family.affine is not None:
-        K, k, S = _contiguous(*family.affine)
+        K, k, S = kernels.contiguous(*family.affine)
         T, du, dx = K.shape
         return _ControlArrays(False, K, k, S, k, S, np.zeros((T, dx)), np.zeros((T, dx, dx)))
     policy = family.policy
     if isinstance(policy, ExpertPolicy):
         cl, ol = policy.closed_loop, policy.open_loop
-        return _ControlArrays(True, *_contiguous(cl.K, cl.k, cl.cov, ol.k, ol.cov, policy.state_mean,
+        return _ControlArrays(True, *kernels.contiguous(cl.K, cl.k, cl.cov, ol.k, ol.cov, policy.state_mean,
                                                  policy._whiten))
     return None
 
@@ -277,15 +267,15 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
     cross = np.empty((T, dx, d))
     # per nonlinear family: its moments and input beliefs at each step, linearised in one batch afterwards
     records: dict[int, list] = {i: [] for i, f in enumerate(graph.factors) if f.affine is None}
-    stacked = {i: _contiguous(*f.affine) for i, f in enumerate(graph.factors) if f.affine is not None}
-    rules = {} if backend is None else {n: rule if rule is None else _contiguous(*rule)
+    stacked = {i: kernels.contiguous(*f.affine) for i, f in enumerate(graph.factors) if f.affine is not None}
+    rules = {} if backend is None else {n: rule if rule is None else kernels.contiguous(*rule)
                                         for n in (dx, d) for rule in (backend.rule(n),)}
     control = {i: _control_arrays(f) for i, f in enumerate(graph.factors) if f.kind == "control"}
-    noises = {i: _contiguous(f.noise(f.steps[0], alpha))[0] for i, f in enumerate(graph.factors)
+    noises = {i: kernels.contiguous(f.noise(f.steps[0], alpha))[0] for i, f in enumerate(graph.factors)
               if f.kind == "measurement"}  # the cost's I / alpha is the same at every step
     log_lik = 0.0
     initial = graph.initial
-    mu, C = _contiguous(initial.target(0), initial.noise(0, alpha))
+    mu, C = kernels.contiguous(initial.target(0), initial.noise(0, alpha))
     for t in range(T + 1):
         pred_mean[t], pred_cov[t] = mu, C
         for i in graph.at(t):
@@ -314,7 +304,7 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
                 else:
                     moments = family.moments(t, mu, C, backend)
                     records[i].append((*moments, mu, C))
-                mu, C, cross[t], info = kernels.predict(*_contiguous(*moments), family.noise(t, alpha))
+                mu, C, cross[t], info = kernels.predict(*kernels.contiguous(*moments), family.noise(t, alpha))
                 if info != 0:
                     raise _not_pd("predicted state covariance", C, t + 1)
     _check_finite(("predicted state covariance", pred_cov), ("predicted mean", pred_mean),
@@ -352,7 +342,7 @@ def _measure(family, i, t, mu, C, dx, stacked, rules, backend, records, noise):
             moments = _point_moments(family.function(t), mean_in, cov_in, rule, family.measurement.rows,
                                      family.name, t)
         else:
-            moments = _contiguous(*family.moments(t, mean_in, cov_in, backend))
+            moments = kernels.contiguous(*family.moments(t, mean_in, cov_in, backend))
         records[i].append((*moments, mean_in, cov_in))
     if sub:  # Cov(tau, y) = C_tau,x P_x^-1 C_x,y (exact under the statistical linearisation)
         mu_y, S_y, C_xy = moments
@@ -361,13 +351,13 @@ def _measure(family, i, t, mu, C, dx, stacked, rules, backend, records, noise):
             raise NumericalError(f"{family.name} factor: the belief covariance is not positive definite",
                                  time_step=t)
         moments = (mu_y, S_y, C_vy)
-    return condition_on_measurement(mu, C, moments, _contiguous(family.target(t))[0], noise, t, family.name)
+    return condition_on_measurement(mu, C, moments, kernels.contiguous(family.target(t))[0], noise, t, family.name)
 
 
 def _linearize_records(family, stacked) -> LinearGaussian:
     """The statistical linearisations of all steps of a nonlinear family, in one batch:
     stacked = (mu_y [S, dy], S_y, C_vy, mean [S, n], cov [S, n, n])."""
-    H, b, Omega, info = kernels.linear_from_moments(*_contiguous(*stacked))
+    H, b, Omega, info = kernels.linear_from_moments(*kernels.contiguous(*stacked))
     if info != 0:
         raise NumericalError(f"{family.kind} factor: the belief covariance is not positive definite",
                              time_step=family.steps[info - 1])
@@ -437,7 +427,7 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
         rule_tau = (np.zeros((1, graph.dim_x + graph.dim_u)), np.ones(1), np.ones(1))
         rule_x = (np.zeros((1, graph.dim_x)), np.ones(1), np.ones(1))
     return _Plan(index["control"], index["stage"], index["dynamics"], index["terminal"], funcs["dynamics"],
-                 funcs["stage"], funcs["terminal"], _contiguous(*rule_tau), _contiguous(*rule_x))
+                 funcs["stage"], funcs["terminal"], kernels.contiguous(*rule_tau), kernels.contiguous(*rule_x))
 
 
 def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool) -> Forward:
@@ -445,22 +435,22 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool) -> Forw
     alpha = graph.alpha
     control = _control_arrays(graph.factors[plan.control])
     dyn = graph.factors[plan.dynamics]
-    Q = _contiguous(dyn.noise_cov)[0]
+    Q = kernels.contiguous(dyn.noise_cov)[0]
     if plan.f is None:
-        F, c, _ = _contiguous(*dyn.affine)
+        F, c, _ = kernels.contiguous(*dyn.affine)
         low = high = np.zeros(du)
     else:
         F, c = np.zeros((T, dx, dx + du)), np.zeros((T, dx))
         low, high = ((np.full(du, -np.inf), np.full(du, np.inf)) if dyn.limits is None
-                     else _contiguous(*dyn.limits))
+                     else kernels.contiguous(*dyn.limits))
     stage = None if plan.stage is None else graph.factors[plan.stage]
     terminal = None if plan.terminal is None else graph.factors[plan.terminal]
-    E = np.zeros((T, 0, dx + du)) if stage is None else _contiguous(stage.measurement.E)[0]
-    y_star = np.zeros((T, 0)) if stage is None else _contiguous(stage.measurement.target)[0]
-    E_T = np.zeros((0, dx)) if terminal is None else _contiguous(terminal.measurement.E[0])[0]
-    y_T = np.zeros(0) if terminal is None else _contiguous(terminal.measurement.target[0])[0]
+    E = np.zeros((T, 0, dx + du)) if stage is None else kernels.contiguous(stage.measurement.E)[0]
+    y_star = np.zeros((T, 0)) if stage is None else kernels.contiguous(stage.measurement.target)[0]
+    E_T = np.zeros((0, dx)) if terminal is None else kernels.contiguous(terminal.measurement.E[0])[0]
+    y_T = np.zeros(0) if terminal is None else kernels.contiguous(terminal.measurement.target[0])[0]
     initial = graph.initial
-    m0, P0 = _contiguous(initial.target(0), initial.noise(0, alpha))
+    m0, P0 = kernels.contiguous(initial.target(0), initial.noise(0, alpha))
     out = kernels.run_forward_sweep(
         plan.f, plan.h, plan.h_T, m0, P0, Q, F, c, low, high, *control, E, y_star, E_T, y_T, float(alpha),
         *plan.rule_tau, *plan.rule_x, bool(condition))
@@ -576,7 +566,7 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
         raise _not_pd("initial state factor covariance", prior.cov, 0)
     W0 = np.linalg.solve(L0, np.eye(dx))
     mean, cov, s, S, K, k, Spi, info = kernels.information_backward(
-        *_contiguous(dlin.H, dlin.b, Q, control.H, control.b, control.Omega, A, r, A_T, r_T, W0, W0 @ prior.mean))
+        *kernels.contiguous(dlin.H, dlin.b, Q, control.H, control.b, control.Omega, A, r, A_T, r_T, W0, W0 @ prior.mean))
     if info > 0:
         raise _not_pd("control prior factor covariance", control.Omega[info - 1], info - 1)
     if info < 0:
@@ -728,10 +718,10 @@ def _expected_cost(family, steps, mean: np.ndarray, cov: np.ndarray, backend) ->
     rule = None if backend is None or family.affine is not None else backend.rule(mean.shape[1])
     if rule is None or len(steps) * rule[0].size <= STREAM_BUDGET:
         return family.expected_cost(mean, cov, backend)
-    rule = _contiguous(*rule)
+    rule = kernels.contiguous(*rule)
     out = np.empty(len(steps))
     for i, t in enumerate(steps):
-        m, P = _contiguous(mean[i], cov[i])
+        m, P = kernels.contiguous(mean[i], cov[i])
         mu_y, S_y, _ = _point_moments(family.function(int(t)), m, P, rule, family.measurement.rows, family.name,
                                       int(t))
         e = family.target(int(t)) - mu_y

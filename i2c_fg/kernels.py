@@ -24,6 +24,8 @@ import numba as nb
 import numpy as np
 from numba import types
 from numba.core.registry import CPUDispatcher as Dispatcher
+from numba.core.types.function_type import WrapperAddressProtocol
+from numba.experimental.function_type import _get_wrapper_address
 
 #: Compiled model functions of (x, u): dynamics f(x, u) and stage features h(x, u).
 STAGE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1], types.float64[:, ::1])
@@ -37,7 +39,96 @@ RANK_TOL = 1e-10
 _jit = nb.njit(cache=True, nogil=True)
 
 
+def contiguous(*arrays):
+    """float64, C-contiguous and writeable: the kernels' one array type (every other layout would be
+    another compiled specialisation)."""
+    out = []
+    for a in arrays:
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        out.append(a if a.flags.writeable else a.copy())
+    return tuple(out)
+
+
 # --- dense building blocks ------------------------------------------------------------------------
+#
+# numba sends ``@`` to BLAS, whose dispatch costs about a microsecond a call; at these sizes a loop is
+# ten to a hundred times faster, so every product below is one of these.
+
+@_jit
+def mm(A, B):
+    """A [n, k] B [k, m]."""
+    n, kk = A.shape
+    m = B.shape[1]
+    X = np.zeros((n, m))
+    for i in range(n):
+        for k in range(kk):
+            a = A[i, k]
+            for j in range(m):
+                X[i, j] += a * B[k, j]
+    return X
+
+
+@_jit
+def mmt(A, B):
+    """A [n, k] B^T for B [m, k]."""
+    n, kk = A.shape
+    m = B.shape[0]
+    X = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for k in range(kk):
+                s += A[i, k] * B[j, k]
+            X[i, j] = s
+    return X
+
+
+@_jit
+def mtm(A, B):
+    """A^T B for A [k, n], B [k, m]."""
+    kk, n = A.shape
+    m = B.shape[1]
+    X = np.zeros((n, m))
+    for k in range(kk):
+        for i in range(n):
+            a = A[k, i]
+            for j in range(m):
+                X[i, j] += a * B[k, j]
+    return X
+
+
+@_jit
+def mv(A, x):
+    """A [n, k] x [k]."""
+    n, kk = A.shape
+    y = np.empty(n)
+    for i in range(n):
+        s = 0.0
+        for k in range(kk):
+            s += A[i, k] * x[k]
+        y[i] = s
+    return y
+
+
+@_jit
+def mtv(A, x):
+    """A^T x for A [k, n]."""
+    kk, n = A.shape
+    y = np.zeros(n)
+    for k in range(kk):
+        a = x[k]
+        for i in range(n):
+            y[i] += A[k, i] * a
+    return y
+
+
+@_jit
+def dot(a, b):
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i] * b[i]
+    return s
+
 
 @_jit
 def cholesky(A):
@@ -90,8 +181,16 @@ def solve_upper(R, B):
 
 @_jit
 def cho_solve(L, B):
-    """S^-1 B from the lower Cholesky factor L of S."""
-    return solve_upper(np.ascontiguousarray(L.T), solve_lower(L, B))
+    """S^-1 B from the lower Cholesky factor L of S (L^-T L^-1 B, L^T read off L)."""
+    X = solve_lower(L, B)
+    n, m = X.shape
+    for c in range(m):
+        for i in range(n - 1, -1, -1):
+            s = X[i, c]
+            for k in range(i + 1, n):
+                s -= L[k, i] * X[k, c]
+            X[i, c] = s / L[i, i]
+    return X
 
 
 @_jit
@@ -174,13 +273,13 @@ def condition_on_prior(m, P, K, k, Sigma):
     d = dx + du
     mu = np.empty(d)
     C = np.empty((d, d))
-    KP = K @ P
+    KP = mm(K, P)
     mu[:dx] = m
-    mu[dx:] = K @ m + k
+    mu[dx:] = mv(K, m) + k
     C[:dx, :dx] = P
     C[dx:, :dx] = KP
     C[:dx, dx:] = KP.T
-    C[dx:, dx:] = symmetrize(KP @ K.T + Sigma)
+    C[dx:, dx:] = symmetrize(mmt(KP, K) + Sigma)
     return mu, C
 
 
@@ -188,9 +287,9 @@ def condition_on_prior(m, P, K, k, Sigma):
 def expert_gaussian(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten):
     """The expert mixture's Gaussian at x's forward mean m (:meth:`i2c_fg.policy.ExpertPolicy.gaussian_at`):
     p = exp(-|whiten (m - state_mean)|^2 / 2), (p K, p k + (1-p) mu_u, p S_cl + (1-p) S_ol + p (1-p) delta delta^T)."""
-    w = whiten @ (m - state_mean)
-    p = math.exp(-0.5 * np.dot(w, w))
-    delta = K @ m + k - mu_u
+    w = mv(whiten, m - state_mean)
+    p = math.exp(-0.5 * dot(w, w))
+    delta = mv(K, m) + k - mu_u
     cov = p * S_cl + (1.0 - p) * S_ol + p * (1.0 - p) * np.outer(delta, delta)
     return p * K, p * k + (1.0 - p) * mu_u, cov
 
@@ -206,7 +305,15 @@ def sigma_points(m, P, xi):
 @_jit
 def points_from_root(m, L, xi):
     """m + L xi_i for unit points xi [n, d]: [n, d]."""
-    return xi @ np.ascontiguousarray(L.T) + m
+    n, d = xi.shape
+    X = np.empty((n, d))
+    for i in range(n):
+        for a in range(d):
+            s = m[a]
+            for b in range(d):
+                s += L[a, b] * xi[i, b]
+            X[i, a] = s
+    return X
 
 
 @_jit
@@ -246,8 +353,8 @@ def weighted_moments(X, Y, m, w_m, w_c):
 @_jit
 def affine_moments(H, b, Omega, mu, C):
     """Exact moments of y = H v + b + N(0, Omega) under N(mu, C): (mu_y, S_y, C_vy)."""
-    CH = C @ H.T
-    return H @ mu + b, symmetrize(H @ CH + Omega), CH
+    CH = mmt(C, H)
+    return mv(H, mu) + b, symmetrize(mm(H, CH) + Omega), CH
 
 
 @_jit
@@ -258,7 +365,7 @@ def condition_on_measurement(mu, C, mu_y, S_y, C_vy, target, R):
     if info != 0:
         return mu, C, v, L, info
     SiCT = cho_solve(L, np.ascontiguousarray(C_vy.T))  # S^-1 C_vy^T
-    return mu + SiCT.T @ v, symmetrize(C - C_vy @ SiCT), v, L, 0
+    return mu + mtv(SiCT, v), symmetrize(C - mm(C_vy, SiCT)), v, L, 0
 
 
 @_jit
@@ -268,7 +375,7 @@ def state_cross(C, P_x, C_xy):
     L, info = cholesky(P_x)
     if info != 0:
         return np.zeros((C.shape[0], C_xy.shape[1])), info
-    return np.ascontiguousarray(C[:, :dx]) @ cho_solve(L, C_xy), 0
+    return mm(C[:, :dx], cho_solve(L, C_xy)), 0
 
 
 @_jit
@@ -286,7 +393,7 @@ def innovation_log_density(v, L):
     logdet = 0.0
     for i in range(L.shape[0]):
         logdet += math.log(L[i, i])
-    return -0.5 * (np.dot(w, w) + 2.0 * logdet + v.shape[0] * math.log(2.0 * math.pi))
+    return -0.5 * (dot(w, w) + 2.0 * logdet + v.shape[0] * math.log(2.0 * math.pi))
 
 
 @_jit
@@ -304,8 +411,8 @@ def linear_from_moments(mu_y, S_y, C_xy, m, P):
             return H, b, Omega, s + 1
         Hs = np.ascontiguousarray(cho_solve(L, C_xy[s]).T)
         H[s] = Hs
-        b[s] = mu_y[s] - Hs @ m[s]
-        Omega[s] = symmetrize(S_y[s] - Hs @ C_xy[s])
+        b[s] = mu_y[s] - mv(Hs, m[s])
+        Omega[s] = symmetrize(S_y[s] - mm(Hs, C_xy[s]))
     return H, b, Omega, 0
 
 
@@ -345,19 +452,19 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
         M = np.zeros((nrow, ncol))
         Ft = F[t]
         if nm > 0:  # [R' L_q, R' F_u, R' F_x | d' - R' c]
-            RF = R @ Ft
-            M[:nm, :dx] = R @ Lq
+            RF = mm(R, Ft)
+            M[:nm, :dx] = mm(R, Lq)
             M[:nm, dx:d] = RF[:, dx:]
             M[:nm, d:d + dx] = RF[:, :dx]
-            M[:nm, ncol - 1] = dv - R @ c[t]
+            M[:nm, ncol - 1] = dv - mv(R, c[t])
         for i in range(dx):  # w's prior
             M[nm + i, i] = 1.0
         # the control prior: W_pi u - W_pi K x = W_pi k
         Wpi = solve_lower(Lp, np.eye(du))
         o = nm + dx
         M[o:o + du, dx:d] = Wpi
-        M[o:o + du, d:d + dx] = -Wpi @ Kp[t]
-        M[o:o + du, ncol - 1] = Wpi @ kp[t]
+        M[o:o + du, d:d + dx] = -mm(Wpi, Kp[t])
+        M[o:o + du, ncol - 1] = mv(Wpi, kp[t])
         o += du
         At = A[t]
         M[o:o + rows, dx:d] = At[:, dx:]
@@ -373,15 +480,15 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
         du_ = np.ascontiguousarray(Rt[dx:d, ncol - 1])
         # the posterior controller p(u_t | x_t)
         Ruu_inv = solve_upper(Ruu, np.eye(du))
-        K[t] = -Ruu_inv @ Rux
-        k[t] = Ruu_inv @ du_
-        Spi[t] = symmetrize(Ruu_inv @ Ruu_inv.T)
+        K[t] = -mm(Ruu_inv, Rux)
+        k[t] = mv(Ruu_inv, du_)
+        Spi[t] = symmetrize(mmt(Ruu_inv, Ruu_inv))
         # x_{t+1} | tau_t: F tau + c + L_q w with w | tau from the first block row
-        LqRi = Lq @ solve_upper(Rww, np.eye(dx))
-        G[t, :, :dx] = np.ascontiguousarray(Ft[:, :dx]) - LqRi @ Rwx
-        G[t, :, dx:] = np.ascontiguousarray(Ft[:, dx:]) - LqRi @ Rwu
-        g[t] = c[t] + LqRi @ dw
-        Sw[t] = LqRi @ np.ascontiguousarray(LqRi.T)
+        LqRi = mm(Lq, solve_upper(Rww, np.eye(dx)))
+        G[t, :, :dx] = Ft[:, :dx] - mm(LqRi, Rwx)
+        G[t, :, dx:] = Ft[:, dx:] - mm(LqRi, Rwu)
+        g[t] = c[t] + mv(LqRi, dw)
+        Sw[t] = mmt(LqRi, LqRi)
         R = np.ascontiguousarray(Rt[d:d + dx, d:d + dx])
         dv = np.ascontiguousarray(Rt[d:d + dx, ncol - 1])
     # x_0: its prior and the message
@@ -395,21 +502,21 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
         if R0[i, i] == 0.0:
             return (np.empty((T, d)), np.empty((T, d, d)), np.empty(dx), np.empty((dx, dx)), K, k, Spi, -1)
     R0_inv = solve_upper(np.ascontiguousarray(R0[:dx, :dx]), np.eye(dx))
-    s = R0_inv @ np.ascontiguousarray(R0[:dx, dx])
-    S = symmetrize(R0_inv @ R0_inv.T)
+    s = mv(R0_inv, R0[:dx, dx])
+    S = symmetrize(mmt(R0_inv, R0_inv))
     mean = np.empty((T, d))
     cov = np.empty((T, d, d))
     for t in range(T):
-        KS = K[t] @ S
+        KS = mm(K[t], S)
         mean[t, :dx] = s
-        mean[t, dx:] = K[t] @ s + k[t]
+        mean[t, dx:] = mv(K[t], s) + k[t]
         cov[t, :dx, :dx] = S
         cov[t, dx:, :dx] = KS
         cov[t, :dx, dx:] = KS.T
-        cov[t, dx:, dx:] = symmetrize(KS @ K[t].T + Spi[t])
+        cov[t, dx:, dx:] = symmetrize(mmt(KS, K[t]) + Spi[t])
         Gt = G[t]
-        s = Gt @ mean[t] + g[t]
-        S = symmetrize(Gt @ cov[t] @ np.ascontiguousarray(Gt.T) + Sw[t])
+        s = mv(Gt, mean[t]) + g[t]
+        S = symmetrize(mmt(mm(Gt, cov[t]), Gt) + Sw[t])
     return mean, cov, s, S, K, k, Spi, 0
 
 
@@ -492,8 +599,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                 X, info = sigma_points(mu, C, xi)
                 if info != 0:
                     return _failed(5, t)
-                Y = np.ascontiguousarray(h(np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
-                                         @ np.ascontiguousarray(E[t].T))
+                Y = mmt(h(np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:])), E[t])
                 mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
                 if not finite:
                     return _failed(2, t)
@@ -536,7 +642,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             X, info = sigma_points(mu, C, xi_x)
             if info != 0:
                 return _failed(5, T)
-            Y = np.ascontiguousarray(h_T(X) @ np.ascontiguousarray(E_T.T))
+            Y = mmt(h_T(X), E_T)
             mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m_x, w_c_x)
             if not finite:
                 return _failed(2, T)
@@ -561,6 +667,72 @@ def _failed(status, t):
             status, t)
 
 
+@_jit
+def _stack_features(x, u):
+    """z = [x; u] (a cost without features)."""
+    N, dx = x.shape
+    out = np.empty((N, dx + u.shape[1]))
+    out[:, :dx] = x
+    out[:, dx:] = u
+    return out
+
+
+@_jit
+def _identity_state(x):
+    return x.copy()
+
+
+def _rollout_cost(f, h, h_T, x0, K, k, low, high, Z, W, z_T, W_T):
+    """The noise-free rollout cost of the linear controller u_t = K_t x_t + k_t from x0 through
+    f(x, clip(u, low, high)): sum_t (z*_t - h(x_t, u_t))^T Theta_t (...) + the terminal term
+    (z_T: [0] without one). Z [T, dz], W [T, dz, dz] (:meth:`i2c_fg.problem.Task.trajectory_cost`)."""
+    T, du, dx = K.shape
+    x = x0.reshape(1, dx).copy()
+    u = np.empty((1, du))
+    ua = np.empty((1, du))
+    total = 0.0
+    dz = Z.shape[1]
+    for t in range(T):
+        for i in range(du):
+            s = k[t, i]
+            for j in range(dx):
+                s += K[t, i, j] * x[0, j]
+            u[0, i] = s
+            ua[0, i] = min(max(s, low[i]), high[i])
+        z = h(x, u)
+        for a in range(dz):
+            ea = Z[t, a] - z[0, a]
+            for b in range(dz):
+                total += ea * W[t, a, b] * (Z[t, b] - z[0, b])
+        x = f(x, ua)
+    n = z_T.shape[0]
+    if n > 0:
+        z = h_T(x)
+        for a in range(n):
+            ea = z_T[a] - z[0, a]
+            for b in range(n):
+                total += ea * W_T[a, b] * (z_T[b] - z[0, b])
+    return total
+
+
+@functools.cache
+def _compiled_rollout_cost():
+    a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
+    f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
+    as_stage_function(_stack_features)
+    as_state_function(_identity_state)
+    signature = types.float64(f, f, g, a1, a3, a2, a1, a1, a2, a3, a1, a2)
+    return nb.njit(signature, cache=True, nogil=True)(_rollout_cost)
+
+
+def rollout_cost(f, h, h_T, x0, K, k, low, high, Z, W, z_T, W_T) -> float:
+    """Run the compiled :func:`_rollout_cost`; f is a compiled model function, h (h_T) one or None for
+    z = [x; u] (z_T = x)."""
+    h = as_stage_function(_stack_features) if h is None else h
+    h_T = as_state_function(_identity_state) if h_T is None else h_T
+    return _compiled_rollout_cost()(f, h, h_T, x0, K, k, low, high, Z, W, z_T, W_T)
+
+
 def _sweep_signature():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
     f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
@@ -582,32 +754,61 @@ def _compiled_sweep():
 
 def is_compiled(fn) -> bool:
     """True for a numba.njit function (a model the compiled sweep can call)."""
-    return isinstance(fn, Dispatcher)
+    return isinstance(fn, (Dispatcher, CompiledFunction))
 
 
-def as_stage_function(fn):
-    """A numba-compiled f(x, u) with :data:`STAGE_SIGNATURE` compiled (ValueError for anything else)."""
+class CompiledFunction(WrapperAddressProtocol):
+    """A numba function compiled for one signature, passed to the compiled sweeps by its address, which is
+    looked up once (numba looks a dispatcher's address up again on every call: ~28 us per argument, against
+    ~8 us for this protocol object; measured). The lookup is numba's own (``_get_wrapper_address``)."""
+
+    def __init__(self, dispatcher, signature) -> None:
+        self.dispatcher, self._signature = dispatcher, signature
+        self._address = _get_wrapper_address(dispatcher, signature)
+
+    def __wrapper_address__(self) -> int:
+        return self._address
+
+    def signature(self):
+        return self._signature
+
+    def __call__(self, *args):
+        return self.dispatcher(*args)
+
+    def __reduce__(self):  # the address is this process's: another process looks it up again
+        return _compiled_function, (self.dispatcher, self._signature)
+
+
+def as_stage_function(fn) -> CompiledFunction:
+    """A numba-compiled f(x, u) compiled for :data:`STAGE_SIGNATURE` (ValueError for anything else)."""
     return _as_function(fn, STAGE_SIGNATURE, "f(x, u)")
 
 
-def as_state_function(fn):
-    """A numba-compiled h(x) with :data:`STATE_SIGNATURE` compiled (ValueError for anything else)."""
+def as_state_function(fn) -> CompiledFunction:
+    """A numba-compiled h(x) compiled for :data:`STATE_SIGNATURE` (ValueError for anything else)."""
     return _as_function(fn, STATE_SIGNATURE, "h(x)")
 
 
-def _as_function(fn, signature, what):
+def _as_function(fn, signature, what) -> CompiledFunction:
+    if isinstance(fn, CompiledFunction):
+        fn = fn.dispatcher
     if not isinstance(fn, Dispatcher):
         raise ValueError(f"a compiled {what} must be a numba.njit function, got {type(fn).__name__}")
+    return _compiled_function(fn, signature)
+
+
+@functools.cache
+def _compiled_function(fn, signature) -> CompiledFunction:
     fn.compile(signature.args)
-    return fn
+    return CompiledFunction(fn, signature)
 
 
 def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                       E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition):
     """Run the compiled sweep; f, h, h_T are compiled model functions, or None for an affine (or absent)
     family (see :func:`_forward_sweep` for the arguments and results)."""
+    none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
     return _compiled_sweep()(
-        _no_stage_function if f is None else f, _no_stage_function if h is None else h,
-        _no_state_function if h_T is None else h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol,
-        state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
+        none_stage if f is None else f, none_stage if h is None else h, none_state if h_T is None else h_T,
+        m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
         f is None, h is None, h_T is None)

@@ -195,12 +195,11 @@ class PoleChainParams:
 # ---- the compiled closed form -------------------------------------------------------------------
 
 @nb.njit(cache=True)
-def _accelerations(q, qd, force, a, b, total_mass, gravity):
-    """qddot of one state (q, qdot [n+1]) under cart force ``force``: M(q) qddot = tau - h - G by Cholesky."""
+def _accelerations(q, qd, force, a, b, total_mass, gravity, M, rhs):
+    """qddot of one state (q, qdot [n+1]) under cart force ``force`` into ``rhs`` [n+1]: M(q) qddot =
+    tau - h - G by Cholesky (M [n+1, n+1] is work space: allocation-free, it runs per point and step)."""
     n = a.shape[0]
     k = n + 1
-    M = np.empty((k, k))
-    rhs = np.empty(k)
     M[0, 0] = total_mass
     rhs[0] = force
     for i in range(n):
@@ -228,7 +227,6 @@ def _accelerations(q, qd, force, a, b, total_mass, gravity):
         for p in range(i + 1, k):
             rhs[i] -= M[p, i] * rhs[p]
         rhs[i] /= M[i, i]
-    return rhs
 
 
 @nb.njit(cache=True)
@@ -237,25 +235,39 @@ def chain_step(x, u, a, b, total_mass, gravity, gear, force_limit, h, substeps, 
     N, dx = x.shape
     k = dx // 2
     out = np.empty((N, dx))
+    M = np.empty((k, k))
+    work = np.empty((11, k))  # q, qd, and RK4's stages
+    q, qd, acc = work[0], work[1], work[2]
     for s in range(N):
         force = gear * min(max(u[s, 0], -force_limit), force_limit)
-        q, qd = x[s, :k].copy(), x[s, k:].copy()
+        for i in range(k):
+            q[i] = x[s, i]
+            qd[i] = x[s, k + i]
         for _ in range(substeps):
             if not rk4:
-                qd = qd + h * _accelerations(q, qd, force, a, b, total_mass, gravity)
-                q = q + h * qd
+                _accelerations(q, qd, force, a, b, total_mass, gravity, M, acc)
+                for i in range(k):
+                    qd[i] = qd[i] + h * acc[i]
+                    q[i] = q[i] + h * qd[i]
             else:
-                a1 = _accelerations(q, qd, force, a, b, total_mass, gravity)
-                q2, qd2 = q + 0.5 * h * qd, qd + 0.5 * h * a1
-                a2 = _accelerations(q2, qd2, force, a, b, total_mass, gravity)
-                q3, qd3 = q + 0.5 * h * qd2, qd + 0.5 * h * a2
-                a3 = _accelerations(q3, qd3, force, a, b, total_mass, gravity)
-                q4, qd4 = q + h * qd3, qd + h * a3
-                a4 = _accelerations(q4, qd4, force, a, b, total_mass, gravity)
-                q = q + h / 6 * (qd + 2 * qd2 + 2 * qd3 + qd4)
-                qd = qd + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
-        out[s, :k] = q
-        out[s, k:] = qd
+                a1, a2, a3, a4 = work[3], work[4], work[5], work[6]
+                q2, qd2, q3, qd3 = work[7], work[8], work[9], work[10]
+                _accelerations(q, qd, force, a, b, total_mass, gravity, M, a1)
+                for i in range(k):
+                    q2[i], qd2[i] = q[i] + 0.5 * h * qd[i], qd[i] + 0.5 * h * a1[i]
+                _accelerations(q2, qd2, force, a, b, total_mass, gravity, M, a2)
+                for i in range(k):
+                    q3[i], qd3[i] = q[i] + 0.5 * h * qd2[i], qd[i] + 0.5 * h * a2[i]
+                _accelerations(q3, qd3, force, a, b, total_mass, gravity, M, a3)
+                for i in range(k):  # q4, qd4 overwrite q2, qd2 (no longer needed after the sum below)
+                    q2[i], qd2[i] = q[i] + h * qd3[i], qd[i] + h * a3[i]
+                _accelerations(q2, qd2, force, a, b, total_mass, gravity, M, a4)
+                for i in range(k):
+                    q[i] = q[i] + h / 6 * (qd[i] + 2 * (qd[i] + 0.5 * h * a1[i]) + 2 * qd3[i] + qd2[i])
+                    qd[i] = qd[i] + h / 6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i])
+        for i in range(k):
+            out[s, i] = q[i]
+            out[s, k + i] = qd[i]
     return out
 
 
