@@ -508,13 +508,11 @@ class Smoothed(NamedTuple):
 
 
 def _whitened_stack(H: np.ndarray, rhs: np.ndarray, cov: np.ndarray, steps, what: str):
-    """W_t H_t and W_t rhs_t with W_t = chol(cov_t)^-1 for a stack of steps (batched)."""
-    try:
-        L = np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
-        bad = next(j for j in range(cov.shape[0]) if lapack.dpotrf(cov[j], lower=1)[1] != 0)
-        raise _not_pd(f"{what} factor covariance", cov[bad], steps[bad]) from None
-    return np.linalg.solve(L, H), np.linalg.solve(L, rhs[..., None])[..., 0]
+    """W_t H_t and W_t rhs_t with W_t = chol(cov_t)^-1 for a stack of steps."""
+    WH, Wr, info = kernels.whiten_stack(*kernels.contiguous(H, rhs, cov))
+    if info != 0:
+        raise _not_pd(f"{what} factor covariance", cov[info - 1], steps[info - 1])
+    return WH, Wr
 
 
 def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
@@ -533,8 +531,11 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
                 continue
             steps = np.asarray(family.steps)
             H, b, Omega = lin[i]
-            noise = np.stack([family.noise(t, alpha) for t in steps])
-            target = np.stack([family.target(t) for t in steps])
+            if family.is_cost:  # y* = E h + N(0, I / alpha), the targets stacked already
+                noise, target = np.eye(Omega.shape[-1]) / alpha, family.measurement.target
+            else:
+                noise = np.stack([family.noise(t, alpha) for t in steps])
+                target = np.stack([family.target(t) for t in steps])
             WH, Wr = _whitened_stack(H, target - b, Omega + noise, steps, family.name)
             on_x = family.on_state or H.shape[-1] == dx
             stage = steps < T
@@ -565,8 +566,8 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
     if info != 0:
         raise _not_pd("initial state factor covariance", prior.cov, 0)
     W0 = np.linalg.solve(L0, np.eye(dx))
-    mean, cov, s, S, K, k, Spi, info = kernels.information_backward(
-        *kernels.contiguous(dlin.H, dlin.b, Q, control.H, control.b, control.Omega, A, r, A_T, r_T, W0, W0 @ prior.mean))
+    mean, cov, s, S, K, k, Spi, info = kernels.information_backward(*kernels.contiguous(
+        dlin.H, dlin.b, Q, control.H, control.b, control.Omega, A, r, A_T, r_T, W0, W0 @ prior.mean))
     if info > 0:
         raise _not_pd("control prior factor covariance", control.Omega[info - 1], info - 1)
     if info < 0:
@@ -716,6 +717,15 @@ STREAM_BUDGET = 1 << 22
 def _expected_cost(family, steps, mean: np.ndarray, cov: np.ndarray, backend) -> np.ndarray:
     """E_q[C_t] = |y*_t - mu_t|^2 + tr S_t of a cost family at its steps under N(mean_i, cov_i)."""
     rule = None if backend is None or family.affine is not None else backend.rule(mean.shape[1])
+    if rule is not None and family.compiled is not None:
+        m = family.measurement
+        out, info = kernels.expected_costs(family.compiled, family.on_state, family.dim_x,
+                                           *kernels.contiguous(m.E, m.target, mean, cov, *rule))
+        if info < 0:
+            raise NumericalError(f"{family.name} factor: function returned non-finite values at the smoothed "
+                                 f"belief", time_step=int(steps[-info - 1]))
+        if info == 0:
+            return out
     if rule is None or len(steps) * rule[0].size <= STREAM_BUDGET:
         return family.expected_cost(mean, cov, backend)
     rule = kernels.contiguous(*rule)

@@ -416,6 +416,26 @@ def linear_from_moments(mu_y, S_y, C_xy, m, P):
     return H, b, Omega, 0
 
 
+@_jit
+def whiten_stack(H, rhs, cov):
+    """W_t H_t and W_t rhs_t with W_t = chol(cov_t)^-1 over a stack H [S, r, n], rhs [S, r], cov [S, r, r]:
+    (WH, Wr, info), info = 1 + the first step whose cov is not positive definite (0: none)."""
+    S, r, n = H.shape
+    WH = np.empty((S, r, n))
+    Wr = np.empty((S, r))
+    for s in range(S):
+        L, info = cholesky(cov[s])
+        if info != 0:
+            return WH, Wr, s + 1
+        WH[s] = solve_lower(L, H[s])
+        for i in range(r):
+            v = rhs[s, i]
+            for k in range(i):
+                v -= L[i, k] * Wr[s, k]
+            Wr[s, i] = v / L[i, i]
+    return WH, Wr, 0
+
+
 # --- the square-root information backward pass ----------------------------------------------------
 
 @_jit
@@ -731,6 +751,49 @@ def rollout_cost(f, h, h_T, x0, K, k, low, high, Z, W, z_T, W_T) -> float:
     h = as_stage_function(_stack_features) if h is None else h
     h_T = as_state_function(_identity_state) if h_T is None else h_T
     return _compiled_rollout_cost()(f, h, h_T, x0, K, k, low, high, Z, W, z_T, W_T)
+
+
+def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c):
+    """E ||y*_t - E_t h(v)||^2 = ||y*_t - mu_t||^2 + tr S_t under v ~ N(mean_t, cov_t) for a cost family's
+    steps (h(x, u) of tau = [x (dx); u], or h_T(x) when ``on_state``), streamed step by step: (costs [S],
+    info) with info = 1 + the first step whose cov is not positive definite (the caller takes an
+    eigen-root) or -(1 + the step) whose features are not finite (0: fine)."""
+    S = mean.shape[0]
+    out = np.empty(S)
+    for s in range(S):
+        X, info = sigma_points(mean[s], cov[s], xi)
+        if info != 0:
+            return out, s + 1
+        if on_state:
+            Z = h_T(X)
+        else:
+            Z = h(np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
+        Y = mmt(Z, E[s])
+        mu_y, S_y, _, finite = weighted_moments(X, Y, mean[s], w_m, w_c)
+        if not finite:
+            return out, -(s + 1)
+        c = 0.0
+        for a in range(mu_y.shape[0]):
+            e = target[s, a] - mu_y[a]
+            c += e * e + S_y[a, a]
+        out[s] = c
+    return out, 0
+
+
+@functools.cache
+def _compiled_expected_costs():
+    a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
+    f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
+    signature = types.Tuple((a1, types.int64))(f, g, types.boolean, types.int64, a3, a2, a2, a3, a2, a1, a1)
+    return nb.njit(signature, cache=True, nogil=True)(_expected_costs)
+
+
+def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m, w_c):
+    """Run the compiled :func:`_expected_costs` for a compiled stage h(x, u) (or terminal h_T(x) when
+    ``on_state``)."""
+    none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
+    return _compiled_expected_costs()(none_stage if on_state else h, h if on_state else none_state, on_state,
+                                      dim_x, E, target, mean, cov, xi, w_m, w_c)
 
 
 def _sweep_signature():

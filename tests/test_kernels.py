@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 import i2c_fg as i2c
 from i2c_fg import kernels
-from i2c_fg.estep import estep, forward
+from i2c_fg.estep import _compiled_plan, estep, forward
 from i2c_fg.graph import ControlGraph
 from i2c_fg.tasks import pendulum
 
@@ -69,22 +71,21 @@ def random_pendulum_graph(seed: int):
     return ControlGraph.from_task(task, prior, alpha=0.5 + rng.random())
 
 
-def attach(graph, f, h, h_T):
-    """The factors' ``compiled`` attribute (to be declared by the factors; set here by hand)."""
+def detach(graph):
+    """The same graph with its compiled model functions removed: the Python-stepped sweep."""
     for family in graph.factors:
-        if family.kind == "dynamics":
-            object.__setattr__(family, "compiled", kernels.as_stage_function(f))
-        elif getattr(family, "is_cost", False):
-            object.__setattr__(family, "compiled", kernels.as_state_function(h_T) if family.on_state
-                               else kernels.as_stage_function(h))
+        if family.compiled is not None:
+            object.__setattr__(family, "compiled", None)
     return graph
 
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_compiled_and_python_sweeps_equal_the_numpy_reference_on_a_nonlinear_task(seed):
-    f, h, h_T = pendulum.dynamics, pendulum.features, pendulum.terminal_features
-    python_graph = random_pendulum_graph(seed)
-    compiled_graph = attach(random_pendulum_graph(seed), f, h, h_T)
+    f, h, h_T = pendulum.dynamics, pendulum.features, pendulum.terminal_features  # the numpy reference's model
+    python_graph = detach(random_pendulum_graph(seed))
+    compiled_graph = random_pendulum_graph(seed)  # the built-in pendulum's f, h, h_T are numba functions
+    assert _compiled_plan(compiled_graph, i2c.Cubature()) is not None
+    assert _compiled_plan(python_graph, i2c.Cubature()) is None
     means, covs, m_T, P_T, ll = numpy_cubature_forward(python_graph, f, h, h_T)
     normaliser = sum(c.log_normalizer(python_graph.alpha) for c in python_graph.costs)
     for graph in (python_graph, compiled_graph):
@@ -99,6 +100,9 @@ def test_compiled_and_python_sweeps_equal_the_numpy_reference_on_a_nonlinear_tas
     np.testing.assert_allclose(a.mean, b.mean, rtol=0, atol=ROUND_OFF)
     np.testing.assert_allclose(a.cov, b.cov, rtol=0, atol=ROUND_OFF)
     np.testing.assert_allclose(a.controller.K, b.controller.K, rtol=0, atol=1e-10)
+    # the expected cost under the smoothed marginals: numpy quadrature against the compiled kernel
+    np.testing.assert_allclose(b.expected_cost, a.expected_cost, rtol=ROUND_OFF, atol=0)
+    assert math.isfinite(a.total_cost) and a.total_cost == pytest.approx(b.total_cost, rel=ROUND_OFF)
 
 
 @pytest.mark.parametrize("dx,du", [(2, 1), (4, 2)])
@@ -134,7 +138,8 @@ def test_non_finite_dynamics_in_the_compiled_sweep_names_the_step():
             out[0, 0] = np.inf
         return out
 
-    graph = attach(random_pendulum_graph(0), blows_up, pendulum.features, pendulum.terminal_features)
+    graph = random_pendulum_graph(0)
+    object.__setattr__(graph.dynamics, "compiled", kernels.as_stage_function(blows_up))
     with pytest.raises(i2c.NumericalError, match="non-finite") as caught:
         forward(graph, i2c.Cubature())
     assert caught.value.time_step == 0
