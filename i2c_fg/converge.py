@@ -29,11 +29,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import kernels
 from .baselines import ilqr
 from .policy import LinearGaussianPolicy
 from .problem import Task
-from .rollout import rollout
+from .rollout import affine_rollouts, rollout
 
 #: The polished controller's covariance in the final E-step, per action dimension (a tight prior: the E-step
 #: keeps the polished plan and forms its own gains about it).
@@ -54,28 +53,12 @@ class Polished(NamedTuple):
 
 
 def rollout_cost(task: Task, policy) -> float:
-    """The noise-free rollout cost of a policy's mean from the mean initial state (in one compiled call for a
+    """The noise-free rollout cost of a policy's mean from the mean initial state (one compiled call for a
     linear controller on a task whose dynamics and cost features are numba functions)."""
-    compiled = _compiled_rollout(task, policy)
-    if compiled is not None:
-        return compiled
+    if isinstance(policy, LinearGaussianPolicy):
+        return float(affine_rollouts(task, policy.k, policy.K)[2][0])
     x, u = rollout(task, policy, task.x0.mean)
     return float(task.trajectory_cost(x, u).sum())
-
-
-def _compiled_rollout(task: Task, policy) -> float | None:
-    f, cost = getattr(task.dynamics, "f", None), task.cost
-    if not (isinstance(policy, LinearGaussianPolicy) and kernels.is_compiled(f)
-            and all(fn is None or kernels.is_compiled(fn) for fn in (cost.h, cost.terminal_h))):
-        return None
-    T, du = task.horizon, task.dim_u
-    low, high = ((np.full(du, -np.inf), np.full(du, np.inf)) if task.action_limits is None
-                 else task.action_limits)
-    Z, W = cost.targets(T)
-    z_T, W_T = (cost.terminal_target, cost.terminal_weight) if cost.has_terminal else (np.zeros(0), np.zeros((0, 0)))
-    return kernels.rollout_cost(kernels.as_stage_function(f), cost.h and kernels.as_stage_function(cost.h),
-                                cost.terminal_h and kernels.as_state_function(cost.terminal_h),
-                                *kernels.contiguous(task.x0.mean, policy.K, policy.k, low, high, Z, W, z_T, W_T))
 
 
 def polish(task: Task, policy, iterations: int = 100, tol: float = 1e-7) -> Polished:

@@ -540,6 +540,160 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
     return mean, cov, s, S, K, k, Spi, 0
 
 
+# --- the Gauss-Newton (box-DDP) backward pass of the baselines and the convergence phase ---------
+
+@_jit
+def _quadratic(H, g, x):
+    return 0.5 * dot(x, mv(H, x)) + dot(g, x)
+
+
+@_jit
+def _clip(x, lower, upper):
+    out = np.empty(x.shape[0])
+    for i in range(x.shape[0]):
+        out[i] = min(max(x[i], lower[i]), upper[i])
+    return out
+
+
+@_jit
+def _clamped(x, grad, lower, upper):
+    out = np.empty(x.shape[0], dtype=np.bool_)
+    for i in range(x.shape[0]):
+        out[i] = (x[i] <= lower[i] and grad[i] > 0.0) or (x[i] >= upper[i] and grad[i] < 0.0)
+    return out
+
+
+@_jit
+def _block(H, rows, cols):
+    out = np.empty((rows.shape[0], cols.shape[0]))
+    for i in range(rows.shape[0]):
+        for j in range(cols.shape[0]):
+            out[i, j] = H[rows[i], cols[j]]
+    return out
+
+
+@_jit
+def box_qp(H, g, lower, upper, x0, max_iter=100, tol_grad=1e-8, tol_improve=1e-8, armijo=0.1, backtrack=0.6,
+           min_step=1e-22):
+    """min_x 1/2 x^T H x + g^T x s.t. lower <= x <= upper by projected Newton (the algorithm of
+    :func:`i2c_fg.baselines._common.box_qp`): (x, free, the Cholesky factor of H over the free rows ([0, 0]
+    when every row is clamped), info); info = 1 when H is not positive definite on the free rows."""
+    n = g.shape[0]
+    none = np.zeros((0, 0))
+    if n == 1:  # one action: the projected Newton step is exact, clip(-g / H)
+        free = np.ones(1, dtype=np.bool_)
+        if not H[0, 0] > 0.0:
+            return x0.copy(), free, none, 1
+        x = np.array([min(max(-g[0] / H[0, 0], lower[0]), upper[0])])
+        grad = g[0] + H[0, 0] * x[0]
+        free[0] = not ((x[0] <= lower[0] and grad > 0.0) or (x[0] >= upper[0] and grad < 0.0))
+        return x, free, (np.sqrt(H[:1, :1]) if free[0] else none), 0
+    x = _clip(x0, lower, upper)
+    value = _quadratic(H, g, x)
+    factored = np.zeros(n, dtype=np.bool_)
+    chol = none
+    have = False
+    for _ in range(max_iter):
+        grad = g + mv(H, x)
+        clamped = _clamped(x, grad, lower, upper)
+        free_idx = np.flatnonzero(~clamped)
+        if free_idx.shape[0] == 0:
+            return x, ~clamped, none, 0
+        if not have or np.any(factored != clamped):
+            chol, info = cholesky(_block(H, free_idx, free_idx))
+            if info != 0:
+                return x, ~clamped, none, 1
+            factored, have = clamped.copy(), True
+        norm = 0.0
+        for i in free_idx:
+            norm += grad[i] * grad[i]
+        if math.sqrt(norm) < tol_grad:
+            break
+        clamped_idx = np.flatnonzero(clamped)
+        rhs = g[free_idx] + mv(_block(H, free_idx, clamped_idx), x[clamped_idx])
+        newton = cho_solve(chol, rhs.reshape(-1, 1))[:, 0]
+        search = np.zeros(n)
+        for j in range(free_idx.shape[0]):
+            search[free_idx[j]] = -newton[j] - x[free_idx[j]]
+        slope = dot(search, grad)
+        if slope >= 0.0:
+            break
+        step = 1.0
+        while True:
+            candidate = _clip(x + step * search, lower, upper)
+            new_value = _quadratic(H, g, candidate)
+            if (new_value - value) / (step * slope) >= armijo:
+                break
+            step *= backtrack
+            if step < min_step:
+                return x, ~clamped, chol, 0
+        improvement = value - new_value
+        x, value = candidate, new_value
+        if improvement < tol_improve * abs(value):
+            break
+    grad = g + mv(H, x)
+    clamped = _clamped(x, grad, lower, upper)
+    free_idx = np.flatnonzero(~clamped)
+    if free_idx.shape[0] == 0:
+        return x, ~clamped, none, 0
+    if np.any(factored != clamped):
+        chol, info = cholesky(_block(H, free_idx, free_idx))
+        if info != 0:
+            return x, ~clamped, none, 1
+    return x, ~clamped, chol, 0
+
+
+@_jit
+def riccati(F, l, L, l_T, L_T, regularization, low, high, bounded, warm):
+    """The Riccati sweep of :func:`i2c_fg.baselines._common.riccati` (its module docstring has the maths):
+    F [T, dx, d], l [T, d], L [T, d, d], l_T [dx], L_T [dx, dx]; low, high [T, du] the bounds on the step
+    (used when ``bounded``), warm [T, du] the box QP's start. Returns (K, k, Q~_uu, dV [2], info), info =
+    1 + the step whose Q~_uu is not positive definite (0: fine)."""
+    T, dx, d = F.shape
+    du = d - dx
+    K = np.zeros((T, du, dx))
+    k = np.zeros((T, du))
+    Quu_out = np.empty((T, du, du))
+    dV = np.zeros(2)
+    v = l_T.copy()
+    V = L_T.copy()
+    for t in range(T - 1, -1, -1):
+        Ft = F[t]
+        Q = L[t] + mtm(Ft, mm(V, Ft))
+        q = l[t] + mtv(Ft, v)
+        Qxx, Qux, Quu = Q[:dx, :dx], np.ascontiguousarray(Q[dx:, :dx]), np.ascontiguousarray(Q[dx:, dx:])
+        qx, qu = q[:dx], np.ascontiguousarray(q[dx:])
+        Quu_reg = Quu.copy()
+        for i in range(du):
+            Quu_reg[i, i] += regularization
+        Quu_reg = symmetrize(Quu_reg)
+        if not bounded:
+            chol, info = cholesky(Quu_reg)
+            if info != 0:
+                return K, k, Quu_out, dV, t + 1
+            k[t] = -cho_solve(chol, qu.reshape(-1, 1))[:, 0]
+            K[t] = -cho_solve(chol, Qux)
+        else:
+            kt, free, chol, info = box_qp(Quu_reg, qu, low[t], high[t], warm[t])
+            if info != 0:
+                return K, k, Quu_out, dV, t + 1
+            k[t] = kt
+            if chol.shape[0] > 0:
+                rows = np.flatnonzero(free)
+                sol = cho_solve(chol, _block(Qux, rows, np.arange(dx)))
+                for j in range(rows.shape[0]):
+                    K[t, rows[j]] = -sol[j]
+        Quu_out[t] = Quu_reg
+        kt = k[t]
+        Kt = K[t]
+        dV[0] += dot(kt, qu)
+        dV[1] += 0.5 * dot(kt, mv(Quu, kt))
+        KQuu = mtm(Kt, Quu)
+        v = qx + mv(KQuu, kt) + mtv(Kt, qu) + mtv(Qux, kt)
+        V = symmetrize(Qxx + mm(KQuu, Kt) + mtm(Kt, Qux) + mtm(Qux, Kt))
+    return K, k, Quu_out, dV, 0
+
+
 # --- the compiled forward sweep -------------------------------------------------------------------
 
 @_jit
@@ -702,55 +856,74 @@ def _identity_state(x):
     return x.copy()
 
 
-def _rollout_cost(f, h, h_T, x0, K, k, low, high, Z, W, z_T, W_T):
-    """The noise-free rollout cost of the linear controller u_t = K_t x_t + k_t from x0 through
-    f(x, clip(u, low, high)): sum_t (z*_t - h(x_t, u_t))^T Theta_t (...) + the terminal term
-    (z_T: [0] without one). Z [T, dz], W [T, dz, dz] (:meth:`i2c_fg.problem.Task.trajectory_cost`)."""
+def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T):
+    """Noise-free rollouts of the affine controllers u_t = ubar_t + a k_t + K_t (x_t - xbar_t), one per step
+    size a in ``alphas`` (commanded actions clipped to [low, high] when ``clip``), from x0 through
+    f(x, clip(u, low, high)), in one f call per time step for all of them, with their costs
+    sum_t (z*_t - h(x_t, u_t))^T Theta_t (...) + the terminal term (z_T: [0] without one); Z [T, dz],
+    W [T, dz, dz] (:meth:`i2c_fg.problem.Task.trajectory_cost`). Returns (x [n, T+1, dx], u [n, T, du],
+    costs [n])."""
     T, du, dx = K.shape
-    x = x0.reshape(1, dx).copy()
-    u = np.empty((1, du))
-    ua = np.empty((1, du))
-    total = 0.0
+    n = alphas.shape[0]
+    xs = np.empty((n, T + 1, dx))
+    us = np.empty((n, T, du))
+    costs = np.zeros(n)
+    x = np.empty((n, dx))
+    for a in range(n):
+        x[a] = x0
+    xs[:, 0] = x
+    u = np.empty((n, du))
+    applied = np.empty((n, du))
     dz = Z.shape[1]
     for t in range(T):
-        for i in range(du):
-            s = k[t, i]
-            for j in range(dx):
-                s += K[t, i, j] * x[0, j]
-            u[0, i] = s
-            ua[0, i] = min(max(s, low[i]), high[i])
+        for a in range(n):
+            for i in range(du):
+                s = ubar[t, i] + alphas[a] * k[t, i]
+                for j in range(dx):
+                    s += K[t, i, j] * (x[a, j] - xbar[t, j])
+                if clip:
+                    s = min(max(s, low[i]), high[i])
+                u[a, i] = s
+                applied[a, i] = min(max(s, low[i]), high[i])
+        us[:, t] = u
         z = h(x, u)
-        for a in range(dz):
-            ea = Z[t, a] - z[0, a]
-            for b in range(dz):
-                total += ea * W[t, a, b] * (Z[t, b] - z[0, b])
-        x = f(x, ua)
-    n = z_T.shape[0]
-    if n > 0:
+        for a in range(n):
+            c = 0.0
+            for p in range(dz):
+                e = Z[t, p] - z[a, p]
+                for q in range(dz):
+                    c += e * W[t, p, q] * (Z[t, q] - z[a, q])
+            costs[a] += c
+        x = f(x, applied)
+        xs[:, t + 1] = x
+    m = z_T.shape[0]
+    if m > 0:
         z = h_T(x)
         for a in range(n):
-            ea = z_T[a] - z[0, a]
-            for b in range(n):
-                total += ea * W_T[a, b] * (z_T[b] - z[0, b])
-    return total
+            c = 0.0
+            for p in range(m):
+                e = z_T[p] - z[a, p]
+                for q in range(m):
+                    c += e * W_T[p, q] * (z_T[q] - z[a, q])
+            costs[a] += c
+    return xs, us, costs
 
 
 @functools.cache
-def _compiled_rollout_cost():
+def _compiled_affine_rollouts():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
     f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
-    as_stage_function(_stack_features)
-    as_state_function(_identity_state)
-    signature = types.float64(f, f, g, a1, a3, a2, a1, a1, a2, a3, a1, a2)
-    return nb.njit(signature, cache=True, nogil=True)(_rollout_cost)
+    signature = types.Tuple((a3, a3, a1))(f, f, g, a1, a2, a2, a3, a2, a1, a1, a1, types.boolean, a2, a3, a1, a2)
+    return nb.njit(signature, cache=True, nogil=True)(_affine_rollouts)
 
 
-def rollout_cost(f, h, h_T, x0, K, k, low, high, Z, W, z_T, W_T) -> float:
-    """Run the compiled :func:`_rollout_cost`; f is a compiled model function, h (h_T) one or None for
+def affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T):
+    """Run the compiled :func:`_affine_rollouts`; f is a compiled model function, h (h_T) one or None for
     z = [x; u] (z_T = x)."""
     h = as_stage_function(_stack_features) if h is None else h
     h_T = as_state_function(_identity_state) if h_T is None else h_T
-    return _compiled_rollout_cost()(f, h, h_T, x0, K, k, low, high, Z, W, z_T, W_T)
+    return _compiled_affine_rollouts()(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, bool(clip), Z, W, z_T,
+                                       W_T)
 
 
 def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c):
@@ -873,5 +1046,6 @@ def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
     none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
     return _compiled_sweep()(
         none_stage if f is None else f, none_stage if h is None else h, none_state if h_T is None else h_T,
-        m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
+        m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T,
+        alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
         f is None, h is None, h_T is None)

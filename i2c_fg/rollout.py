@@ -12,6 +12,10 @@ On the model, f_t is ``model.transition`` (a Task saturates the action to its
 disturbance is injected by resetting the plant to the disturbed state after the
 step, which keeps a plant rollout bit-for-bit reproducible. The returned actions
 are the commanded ones (what the cost penalises), not the saturated ones.
+
+:func:`affine_rollouts` is the noise-free special case the solvers call in their loops (EM's per-iteration
+rollout cost, the Gauss-Newton line search): affine controllers on a task, with their costs, in one compiled
+call when the task's dynamics and cost features are numba functions, else through :func:`rollout`.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from . import _checks
+from . import _checks, kernels
 
 
 class Model(Protocol):
@@ -183,3 +187,36 @@ def _act(policy: Callable, t: int, x: np.ndarray, streams: list[np.random.Genera
         raise ValueError(f"policy must return actions of shape [{x.shape[0]}, {du}] for {x.shape[0]} states at "
                          f"t = {t}, got shape {list(u.shape)}")
     return u
+
+
+def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None = None,
+                    xbar: np.ndarray | None = None, alphas: np.ndarray | None = None,
+                    clip: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noise-free rollouts from ``task.x0.mean`` of u_t = ubar_t + a k_t + K_t (x_t - xbar_t), one per step
+    size a in ``alphas`` (default [1]; k and xbar default to 0), the commanded actions clipped to the
+    task's limits when ``clip``: (x [n, T+1, dx], u [n, T, du], summed costs [n]). One compiled call when
+    the task's f, h and h_T are numba functions (the built-in tasks), else one ``transition`` per step.
+    ubar [T, du], K [T, du, dx], k [T, du], xbar [T+1, dx] (its last row unused)."""
+    T, dx, du = task.horizon, task.dim_x, task.dim_u
+    k = np.zeros((T, du)) if k is None else k
+    xbar = np.zeros((T + 1, dx)) if xbar is None else xbar
+    alphas = np.ones(1) if alphas is None else np.asarray(alphas, dtype=np.float64)
+    limits = task.action_limits
+    low, high = (np.full(du, -np.inf), np.full(du, np.inf)) if limits is None else limits
+    f, cost = getattr(task.dynamics, "f", None), task.cost
+    if kernels.is_compiled(f) and all(fn is None or kernels.is_compiled(fn) for fn in (cost.h, cost.terminal_h)):
+        Z, W = cost.targets(T)
+        z_T, W_T = ((cost.terminal_target, cost.terminal_weight) if cost.has_terminal
+                    else (np.zeros(0), np.zeros((0, 0))))
+        return kernels.affine_rollouts(
+            kernels.as_stage_function(f), cost.h and kernels.as_stage_function(cost.h),
+            cost.terminal_h and kernels.as_state_function(cost.terminal_h),
+            *kernels.contiguous(task.x0.mean, xbar, ubar, K, k, alphas, low, high), bool(clip),
+            *kernels.contiguous(Z, W, z_T, W_T))
+
+    def controller(t: int, x: np.ndarray) -> np.ndarray:
+        u = ubar[t] + alphas[:, None] * k[t] + (x - xbar[t]) @ K[t].T
+        return np.clip(u, low, high) if clip else u
+
+    x, u = rollout(task, controller, np.repeat(task.x0.mean[None], alphas.size, axis=0))
+    return x, u, task.trajectory_cost(x, u).sum(axis=-1)

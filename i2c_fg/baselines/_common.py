@@ -37,8 +37,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .. import _checks
-from ..gaussian import NotPositiveDefinite, cho_solve, cholesky, psd_solve_batched, symmetrize
+from .. import _checks, kernels
+from ..gaussian import NotPositiveDefinite, psd_solve_batched, symmetrize
 from ..policy import LinearGaussianPolicy
 from ..problem import Task
 from ..rollout import rollout as shared_rollout
@@ -226,96 +226,34 @@ def expand(task: Task, x: Array, u: Array, step: float = FD_STEP) -> Expansion:
 
 # ---- the box QP and the sweep ------------------------------------------------------------------------------
 
-def box_qp(H: Array, g: Array, lower: Array, upper: Array, x0: Array, max_iter: int = 100,
-           tol_grad: float = 1e-8, tol_improve: float = 1e-8, armijo: float = 0.1,
-           backtrack: float = 0.6, min_step: float = 1e-22) -> tuple[Array, Array, Array | None]:
+def box_qp(H: Array, g: Array, lower: Array, upper: Array, x0: Array) -> tuple[Array, Array, Array | None]:
     """min_x 1/2 x^T H x + g^T x s.t. lower <= x <= upper, by projected Newton (Bertsekas 1982, as in
-    Tassa, Mansard & Todorov 2014): Newton steps on the free coordinates, a projected Armijo line search.
+    Tassa, Mansard & Todorov 2014): Newton steps on the free coordinates, a projected Armijo line search
+    (compiled: :func:`i2c_fg.kernels.box_qp`).
 
     H [n, n] positive definite on the free rows (raises NotPositiveDefinite otherwise); g, lower, upper,
     x0 (warm start) [n]. Returns x [n], free [n] bool (the rows not held at a bound by the gradient) and
     the lower Cholesky factor of H over the free rows (None when every row is clamped)."""
-    if g.shape[0] == 1:  # one action: the projected Newton step is exact, clip(-g / H)
-        if not H[0, 0] > 0.0:
-            raise NotPositiveDefinite(f"box QP Hessian {H[0, 0]:.3g} is not positive")
-        x = np.clip(-g / H[0, 0], lower, upper)
-        free = ~(((x <= lower) & (g + H[0, 0] * x > 0)) | ((x >= upper) & (g + H[0, 0] * x < 0)))
-        return x, free, (np.sqrt(H) if free[0] else None)
-    x = np.clip(x0, lower, upper)
-    value = 0.5 * x @ H @ x + g @ x
-    factored, chol = None, None
-    for _ in range(max_iter):
-        grad = g + H @ x
-        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-        free = ~clamped
-        if not free.any():
-            return x, free, None
-        if factored is None or np.any(factored != clamped):
-            chol, factored = cholesky(H[np.ix_(free, free)]), clamped
-        if np.linalg.norm(grad[free]) < tol_grad:
-            break
-        # Newton step on the free rows with the clamped ones fixed
-        search = np.zeros_like(x)
-        search[free] = -cho_solve(chol, g[free] + H[np.ix_(free, clamped)] @ x[clamped]) - x[free]
-        slope = search @ grad
-        if slope >= 0.0:
-            break
-        step = 1.0
-        while True:
-            candidate = np.clip(x + step * search, lower, upper)
-            new_value = 0.5 * candidate @ H @ candidate + g @ candidate
-            if (new_value - value) / (step * slope) >= armijo:
-                break
-            step *= backtrack
-            if step < min_step:
-                return x, free, chol
-        improvement = value - new_value
-        x, value = candidate, new_value
-        if improvement < tol_improve * abs(value):
-            break
-    grad = g + H @ x
-    clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-    free = ~clamped
-    if not free.any():
-        return x, free, None
-    if np.any(factored != clamped):
-        chol = cholesky(H[np.ix_(free, free)])
-    return x, free, chol
+    x, free, chol, info = kernels.box_qp(*kernels.contiguous(H, g, lower, upper, x0))
+    if info != 0:
+        raise NotPositiveDefinite("box QP Hessian is not positive definite on the free rows")
+    return x, free, (chol if chol.shape[0] else None)
 
 
 def riccati(ex: Expansion, regularization: float = 0.0, bounds: tuple[Array, Array] | None = None,
             warm: Array | None = None) -> Sweep:
-    """The sweep of the module docstring. bounds: (low - ubar, high - ubar) [T, du] each, or None
-    (unconstrained); warm [T, du]: box-QP warm start (default 0). Raises NotPositiveDefinite when some
-    Q~_uu is not positive definite (increase the regularisation)."""
+    """The sweep of the module docstring (compiled: :func:`i2c_fg.kernels.riccati`). bounds: (low - ubar,
+    high - ubar) [T, du] each, or None (unconstrained); warm [T, du]: box-QP warm start (default 0). Raises
+    NotPositiveDefinite when some Q~_uu is not positive definite (increase the regularisation)."""
     T, dx, d = ex.F.shape
-    du = d - dx
-    eye = np.eye(du)
-    K, k, Quu_out = np.zeros((T, du, dx)), np.zeros((T, du)), np.empty((T, du, du))
-    v, V = ex.lT, ex.LT
-    dV = np.zeros(2)
-    for t in range(T - 1, -1, -1):
-        F = ex.F[t]
-        Q = ex.L[t] + F.T @ V @ F
-        q = ex.l[t] + F.T @ v
-        Qxx, Qux, Quu = Q[:dx, :dx], Q[dx:, :dx], Q[dx:, dx:]
-        qx, qu = q[:dx], q[dx:]
-        Quu_reg = symmetrize(Quu + regularization * eye)
-        if bounds is None:
-            chol = cholesky(Quu_reg)
-            k[t] = -cho_solve(chol, qu)
-            K[t] = -cho_solve(chol, Qux)
-        else:
-            start = np.zeros(du) if warm is None else warm[t]
-            k[t], free, chol = box_qp(Quu_reg, qu, bounds[0][t], bounds[1][t], start)
-            if chol is not None:
-                K[t][free] = -cho_solve(chol, Qux[free])
-        Quu_out[t] = Quu_reg
-        dV += (k[t] @ qu, 0.5 * k[t] @ Quu @ k[t])
-        KQuu = K[t].T @ Quu
-        v = qx + KQuu @ k[t] + K[t].T @ qu + Qux.T @ k[t]
-        V = symmetrize(Qxx + KQuu @ K[t] + K[t].T @ Qux + Qux.T @ K[t])
-    return Sweep(K, k, Quu_out, dV)
+    low, high = (np.zeros((T, d - dx)), np.zeros((T, d - dx))) if bounds is None else bounds
+    warm = np.zeros((T, d - dx)) if warm is None else warm
+    K, k, Quu, dV, info = kernels.riccati(*kernels.contiguous(ex.F, ex.l, ex.L, ex.lT, ex.LT), float(regularization),
+                                          *kernels.contiguous(low, high), bounds is not None,
+                                          *kernels.contiguous(warm))
+    if info != 0:
+        raise NotPositiveDefinite(f"Q_uu + lambda I is not positive definite at time step {info - 1}")
+    return Sweep(K, k, Quu, dV)
 
 
 def inverse(S: Array) -> Array:

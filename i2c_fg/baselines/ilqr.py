@@ -23,18 +23,16 @@ With lambda_init = 0 one iteration on a linear-quadratic task is the exact LQR s
 
 from __future__ import annotations
 
-from functools import partial
-
 import numpy as np
 
 from .. import _checks
 from ..gaussian import NotPositiveDefinite
 from ..problem import Task
+from ..rollout import affine_rollouts
 from ._common import (
     FD_STEP,
     BaselineResult,
     Recorder,
-    Sweep,
     affine_policy,
     check_task,
     expand,
@@ -49,12 +47,6 @@ from ._common import (
 
 #: The original's line-search steps.
 ALPHAS = 10.0 ** np.linspace(0.0, -3.0, 11)
-
-
-def _forward(t: int, xt: np.ndarray, x: np.ndarray, u: np.ndarray, sweep: Sweep, alphas: np.ndarray,
-             clip) -> np.ndarray:
-    """The line search's actions at time t for every step at once: xt [n_alpha, dx] -> [n_alpha, du]."""
-    return clip(u[t] + alphas[:, None] * sweep.k[t] + (xt - x[t]) @ sweep.K[t].T)
 
 
 def ilqr(task: Task, iterations: int = 200, seed: int = 0, initial_actions: np.ndarray | None = None,
@@ -94,7 +86,6 @@ def ilqr(task: Task, iterations: int = 200, seed: int = 0, initial_actions: np.n
     lam, dlam = float(lambda_init), 1.0
     recorder = Recorder("ilqr", progress, ("step", "regularization"))
     sweep, converged, done = None, False, 0
-    x0 = np.repeat(task.x0.mean[None], alphas.size, axis=0)
 
     def increase(lam: float, dlam: float) -> tuple[float, float]:
         dlam = max(dlam * lambda_factor, lambda_factor)
@@ -127,8 +118,7 @@ def ilqr(task: Task, iterations: int = 200, seed: int = 0, initial_actions: np.n
             converged = True
             break
 
-        xs, us = rollout(task, x0, partial(_forward, x=x, u=u, sweep=sweep, alphas=alphas, clip=clip))
-        costs = total_cost(task, xs, us)
+        xs, us, costs = affine_rollouts(task, u, sweep.K, sweep.k, x, alphas, clip=limits is not None)
         reduction = cost - costs
         predicted = -(alphas * sweep.dV[0] + alphas**2 * sweep.dV[1])
         with np.errstate(divide="ignore", invalid="ignore"):
