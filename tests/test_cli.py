@@ -277,12 +277,12 @@ def test_tol_stops_the_first_phase_as_fit_does(tmp_path):
 
 
 def test_max_time_bounds_the_solve(tmp_path):
-    """Passes once I2C.fit(max_time=) exists: the pendulum's 200 iterations take about 2.6 s."""
+    """5000 pendulum iterations take about 10 s: the budget stops them."""
     out = tmp_path / "budget"
-    proc = cli("solve", "pendulum", "--max-time", "0.3", "--quiet", "--out", str(out))
+    proc = cli("solve", "pendulum", "--iterations", "5000", "--max-time", "0.3", "--quiet", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["settings"]["max_time_s"] == 0.3 and summary["iterations"] < 200
+    assert summary["settings"]["max_time_s"] == 0.3 and summary["iterations"] < 5000
 
 
 def test_seed_reaches_the_monte_carlo_backend(tmp_path):

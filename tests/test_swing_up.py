@@ -87,8 +87,8 @@ def test_certainty_equivalent_planning_reaches_it_too():
 
 def test_max_time_bounds_the_fit_and_tol_stops_em_on_the_rollout_cost():
     task = i2c.tasks.make("pendulum")
-    quick = i2c.I2C(task).fit(max_time=0.02, polish=0)  # 200 iterations take ~0.3 s on the compiled path
-    assert quick.history.iterations < 200 and quick.history.time.sum() < 0.02 + 3 * quick.history.time.max()
-    early = i2c.I2C(task).fit(tol=1e-3, polish=0)
+    quick = i2c.I2C(task).fit(iterations=2000, max_time=0.02, polish=0)  # 2000 iterations take ~4 s
+    assert quick.history.iterations < 2000 and quick.history.time.sum() < 0.02 + 3 * quick.history.time.max()
+    early = i2c.I2C(task).fit(iterations=2000, tol=1e-3, polish=0)
     change = np.abs(np.diff(early.history.rollout_cost[-2:])) / early.history.rollout_cost[-2]
-    assert early.history.iterations < 200 and change[0] <= 1e-3
+    assert early.history.iterations < 2000 and change[0] <= 1e-3

@@ -26,7 +26,9 @@ The hanging start is a symmetric equilibrium: with an initial action mean of
 exactly zero EM never leaves it, so the recommended control prior has a small
 seeded random mean (0.01 N(0, 1)). Recommended settings (measured in
 ``benchmarks/pendulum.py``): cubature, closed-form alpha from 1/100, the expert
-controller and Sigma_u = 0.5, 200 iterations. The original configuration
+controller and Sigma_u = 0.5, 30 iterations, then the Gauss-Newton polish (measured with
+``benchmarks/time_to_solution.py``: 30 iterations reach the same optimum as 200 from six prior seeds,
+in about a tenth of the time; the paper's tables were made with 200). The original configuration
 (open-loop controller, Sigma_u = 2) plans a swing-up too, but its posterior
 feedback gains do not carry a rollout of the model to the top.
 
@@ -88,7 +90,7 @@ def make(horizon: int = 100, seed: int = 0, noise: float = 1e-5) -> Task:
     mu_u = 0.01 * np.random.default_rng(seed).standard_normal((horizon, 1))
     settings = Settings(inference="cubature", alpha=1.0 / 100.0, alpha_update="closed_form", controller="expert",
                         control_prior=LinearGaussianPolicy.open_loop(mu_u, 0.5 * np.eye(1), horizon, 2),
-                        iterations=200, polish=100)
+                        iterations=30, polish=100)
     return Task(dyn, cost, Gaussian(np.array([np.pi, 0.0]), 1e-5 * np.eye(2)), horizon, name="pendulum",
                 settings=settings, action_limits=(np.array([-U_MAX]), np.array([U_MAX])), dt=DT,
                 success=lambda x: bool(np.cos(x[0]) > 0.99 and abs(x[1]) < 0.5),
