@@ -261,7 +261,14 @@ def noise_root(S):
 
 @_jit
 def symmetrize(M):
-    return 0.5 * (M + M.T)
+    """(M + M^T) / 2 in place (every caller passes a temporary), returned."""
+    n = M.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            a = 0.5 * (M[i, j] + M[j, i])
+            M[i, j] = a
+            M[j, i] = a
+    return M
 
 
 # --- the forward steps ----------------------------------------------------------------------------
@@ -759,7 +766,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
         if expert:
             K, k, S = expert_gaussian(mu, Kc[t], kc[t], Sc[t], mu_ol[t], S_ol[t], state_mean[t], whiten[t])
         else:
-            K, k, S = Kc[t].copy(), kc[t].copy(), Sc[t].copy()
+            K, k, S = Kc[t], kc[t], Sc[t]
         lin_K[t] = K
         lin_k[t] = k
         lin_S[t] = S
