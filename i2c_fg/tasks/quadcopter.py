@@ -91,9 +91,10 @@ Example::
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
+from functools import cache, partial
 from types import MappingProxyType
 
+import numba as nb
 import numpy as np
 
 from .. import _checks
@@ -167,6 +168,13 @@ class QuadcopterParams:
         """One semi-implicit Euler step: x [N, 6], u [N, 2] -> [N, 6]."""
         v = self.velocities(x, u)
         return np.concatenate([x[:, :3] + self.dt * v, v], axis=1)
+
+    def compiled_step(self):
+        """:meth:`step` as a numba function f(x [N, 6], u [N, 2]) -> [N, 6] with these parameters as constants
+        (the same arithmetic; for the compiled E-step sweep; cached per parameters)."""
+        low, high = self.thrust_limits
+        return _compiled_step(self.dt, self.mass, self.gravity, self.arm, self.inertia, self.angular_damping,
+                              float(low), float(high))
 
     def jacobian(self, x: Array, u: Array) -> Array:
         """d step / d[x, u]: [N, 6, 8] (the clip's derivative is 1 strictly inside the limits, else 0)."""
@@ -275,6 +283,35 @@ class QuadcopterParams:
                   f'<joint name="right_mount" type="fixed"><parent link="body"/><child link="right_end"/>'
                   f'<origin xyz="{self.arm:.17g} 0 0"/></joint>']
         return '<?xml version="1.0"?>\n<robot name="quadcopter_2d">' + "".join(links + joints) + "</robot>\n"
+
+
+@nb.njit(cache=True)
+def _step(x, u, dt, m, gravity, arm, inertia, damping, low, high):
+    """:meth:`QuadcopterParams.step` for one batch, point by point (compiled)."""
+    out = np.empty((x.shape[0], 6))
+    for n in range(x.shape[0]):
+        u0, u1 = min(max(u[n, 0], low), high), min(max(u[n, 1], low), high)
+        F = u0 + u1
+        psi = x[n, 2]
+        vx = x[n, 3] - dt * F * np.sin(psi) / m
+        vy = x[n, 4] + dt * (F * np.cos(psi) / m - gravity)
+        omega = (x[n, 5] + dt * arm * (u1 - u0) / inertia) / (1.0 + damping * dt)
+        out[n, 0] = x[n, 0] + dt * vx
+        out[n, 1] = x[n, 1] + dt * vy
+        out[n, 2] = x[n, 2] + dt * omega
+        out[n, 3] = vx
+        out[n, 4] = vy
+        out[n, 5] = omega
+    return out
+
+
+@cache
+def _compiled_step(dt, m, gravity, arm, inertia, damping, low, high):
+    @nb.njit(cache=True)
+    def step(x, u):
+        return _step(x, u, dt, m, gravity, arm, inertia, damping, low, high)
+
+    return step
 
 
 def _frozen(array: Array) -> Array:
@@ -414,7 +451,7 @@ def make(horizon: int = 100, noise: str = "low", params: QuadcopterParams = PARA
         raise ValueError(f"noise must be one of {sorted(MEASUREMENT_NOISE)}, got {noise!r}")
     if not isinstance(params, QuadcopterParams):
         raise ValueError(f"params must be a QuadcopterParams, got {type(params).__name__}")
-    dynamics = FunctionDynamics(params.step, 6, 2, noise_cov=PROCESS_NOISE, jacobian=params.jacobian)
+    dynamics = FunctionDynamics(params.compiled_step(), 6, 2, noise_cov=PROCESS_NOISE, jacobian=params.jacobian)
     stage, terminal = window_targets(0, horizon)
     weight = np.zeros((8, 8))
     weight[:6, :6], weight[6:, 6:] = Q, R
