@@ -1,6 +1,7 @@
 """E-step speed: per EM iteration against the dynamics floor, Gauss-Hermite(4) memory, the linear E-step.
 
-For each task (pendulum T = 100, cart-pole T = 500, double cart-pole T = 250) and backend: the median
+For each task (pendulum T = 100, cart-pole T = 500, double cart-pole T = 250, quadcopter T = 100) and
+backend: the median
 wall time of an EM iteration (the solver's own history) with the task's dynamics and cost features as
 plain batched numpy callables (the user's case: the sweep steps in Python around them) and with the
 compiled (numba) model functions (the whole sweep compiled); the dynamics floor, T calls of the numpy
@@ -8,7 +9,8 @@ f on the backend's points; and their ratio. Beside them, as the recorded referen
 code's figures (the authors' public code JoeMWatson/input-inference-for-control, which is not part
 of this project: measured side by side with i2c_fg on this machine class on 2026-12-14, one BLAS
 thread, 44.7 / 254 / 186 ms per cubature iteration). Then Gauss-Hermite(4) on the double cart-pole
-(16,384 points per step) with its peak traced memory, the linear E-step per time step at dx = 4,
+(16,384 points per step) with the peak resident memory of the process that runs it (the library and
+numba included), the linear E-step per time step at dx = 4,
 du = 2, T = 1000, and the first-call compile time (empty numba cache vs. loaded from it).
 
     python benchmarks/speed.py [--iterations N] [--skip-gh]
@@ -17,9 +19,10 @@ du = 2, T = 1000, and the first-call compile time (empty numba cache vs. loaded 
 from __future__ import annotations
 
 import argparse
+import resource
+import subprocess
 import sys
 import time
-import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +30,7 @@ import numpy as np
 import i2c_fg as i2c
 from i2c_fg import kernels
 from i2c_fg.estep import estep
-from i2c_fg.tasks import cartpole, double_cartpole, pendulum, poles
+from i2c_fg.tasks import cartpole, double_cartpole, pendulum, poles, quadcopter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import to_graph  # noqa: E402
@@ -35,11 +38,15 @@ from reference import random_problem  # noqa: E402
 
 #: Research code ms per cubature EM iteration, recorded side by side (see the docstring).
 RESEARCH_MS = {"pendulum": 44.7, "cartpole": 254.0, "double_cartpole": 186.0}
-TASKS = ("pendulum", "cartpole", "double_cartpole")
+TASKS = ("pendulum", "cartpole", "double_cartpole", "quadcopter")
+#: The issue's goals for the compiled model, ms per EM iteration (100x the research code's).
+GOAL_MS = {"pendulum": 0.45, "cartpole": 2.5, "double_cartpole": 1.9}
 
 
 def numpy_model(name: str):
     """The task's numpy dynamics and features (the user's case)."""
+    if name == "quadcopter":  # an affine cost on [x; u]: only the dynamics are a function
+        return quadcopter.PARAMS.step, None, None
     if name == "pendulum":
         def f(x, u):
             theta, thetadot = x[:, 0], x[:, 1]
@@ -69,6 +76,8 @@ def numpy_model(name: str):
 
 
 def compiled_model(name: str):
+    if name == "quadcopter":
+        return quadcopter.PARAMS.compiled_step(), None, None
     if name == "pendulum":
         return pendulum.dynamics, pendulum.features, pendulum.terminal_features
     params = {"cartpole": cartpole.PARAMS, "double_cartpole": double_cartpole.PARAMS}[name]
@@ -86,23 +95,11 @@ def make_task(name: str, f, h, h_T):
                     action_limits=base.action_limits, dt=base.dt)
 
 
-def attach_compiled(solver, f, h, h_T) -> None:
-    """Stand-in for the factors' declared ``compiled`` attribute (to be set by DynamicsFactor.from_task and
-    CostFactor when the task's functions are numba-compiled): mark the graph's families."""
-    for family in solver.graph.factors:
-        if family.kind == "dynamics":
-            object.__setattr__(family, "compiled", kernels.as_stage_function(f))
-        elif getattr(family, "is_cost", False):
-            fn = kernels.as_state_function(h_T) if family.on_state else kernels.as_stage_function(h)
-            object.__setattr__(family, "compiled", fn)
-
-
-def per_iteration(task, backend, iterations: int, compiled=None) -> float:
+def per_iteration(task, backend, iterations: int) -> float:
+    """Median seconds per EM iteration (E-step, M-step and the rollout-cost monitor; no polish)."""
     solver = i2c.I2C(task, inference=backend)
-    if compiled is not None:
-        attach_compiled(solver, *compiled)
-    solver.fit(iterations=2, refine=0)  # warm-up (compilation)
-    return float(np.median(solver.fit(iterations=iterations, refine=0).history.time))
+    solver.fit(iterations=2, refine=0, polish=0)  # warm-up (compilation)
+    return float(np.median(solver.fit(iterations=iterations, refine=0, polish=0).history.time))
 
 
 def dynamics_floor(task, points: int, f, repeats: int = 5) -> float:
@@ -130,22 +127,35 @@ def linear_per_step(repeats: int = 7) -> float:
     return float(np.median(times)) / 1000
 
 
+def gauss_hermite_child() -> tuple[float, int]:
+    """Median seconds per GH(4) EM iteration on the compiled double cart-pole, and the peak RSS [KiB]."""
+    task = make_task("double_cartpole", *compiled_model("double_cartpole"))
+    solver = i2c.I2C(task, inference=i2c.GaussHermite(4, max_points=20_000))
+    solver.fit(iterations=1, refine=0, polish=0)
+    result = solver.fit(iterations=3, refine=0, polish=0)
+    return float(np.median(result.history.time)), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--iterations", type=int, default=20)
     parser.add_argument("--skip-gh", action="store_true")
+    parser.add_argument("--gh-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.gh_child:
+        print(*gauss_hermite_child())
+        return
     start = time.perf_counter()
     warm = compiled_model("double_cartpole")
-    per_iteration(make_task("double_cartpole", *warm), "cubature", 1, warm)
+    per_iteration(make_task("double_cartpole", *warm), "cubature", 1)
     compile_s = time.perf_counter() - start
     stats = kernels._compiled_sweep().stats
     source = "loaded from the numba cache" if stats.cache_hits else "compiled (empty cache)"
     print(f"first call (double cart-pole, cubature, 3 EM iterations, kernels {source}): {compile_s:.2f} s\n")
     backends = {"cubature": lambda d: 2 * d, "unscented": lambda d: 2 * d + 1}
     print("| task | backend | numpy model ms / iter | dynamics floor ms | ratio | compiled model ms / iter | "
-          "research code ms / iter (recorded) |")
-    print("|---|---|---|---|---|---|---|")
+          "goal ms | research code ms / iter (recorded) |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in TASKS:
         numpy_f = numpy_model(name)
         comp = compiled_model(name)
@@ -153,26 +163,20 @@ def main() -> None:
             task = make_task(name, *numpy_f)
             ms = 1e3 * per_iteration(task, backend, args.iterations)
             floor = 1e3 * dynamics_floor(task, points(task.dim_x + task.dim_u), numpy_f[0])
-            fast = 1e3 * per_iteration(make_task(name, *comp), backend, args.iterations, comp)
-            research = f"{RESEARCH_MS[name]:.1f}" if backend == "cubature" else "-"
-            print(f"| {name} | {backend} | {ms:.2f} | {floor:.2f} | {ms / floor:.2f} | {fast:.3f} | {research} |",
-                  flush=True)
+            fast = 1e3 * per_iteration(make_task(name, *comp), backend, args.iterations)
+            research = f"{RESEARCH_MS[name]:.1f}" if backend == "cubature" and name in RESEARCH_MS else "-"
+            goal = f"{GOAL_MS[name]}" if backend == "cubature" and name in GOAL_MS else "-"
+            print(f"| {name} | {backend} | {ms:.2f} | {floor:.2f} | {ms / floor:.2f} | {fast:.3f} | {goal} | "
+                  f"{research} |", flush=True)
     if not args.skip_gh:
-        comp = compiled_model("double_cartpole")
-        task = make_task("double_cartpole", *comp)
-        backend = i2c.GaussHermite(4, max_points=20_000)
-        solver = i2c.I2C(task, inference=backend)
-        attach_compiled(solver, *comp)
-        solver.fit(iterations=1, refine=0)
-        tracemalloc.start()
-        result = solver.fit(iterations=3, refine=0)
-        peak = tracemalloc.get_traced_memory()[1]
-        tracemalloc.stop()
-        gh = float(np.median(result.history.time))
+        # in a child process, so that its peak resident memory (numba's allocations included) is its own
+        child = subprocess.run([sys.executable, __file__, "--gh-child"], capture_output=True, text=True, check=True)
+        gh, peak_kib = map(float, child.stdout.split())
         numpy_task = make_task("double_cartpole", *numpy_model("double_cartpole"))
         floor = dynamics_floor(numpy_task, 4**7, numpy_model("double_cartpole")[0], repeats=1)
-        print(f"\nGauss-Hermite(4), double cart-pole (16,384 points), compiled model: {gh:.3f} s per iteration "
-              f"(under tracemalloc), peak traced memory {peak / 2**30:.3f} GB; numpy dynamics floor {floor:.2f} s")
+        print(f"\nGauss-Hermite(4), double cart-pole (16,384 points per step), compiled model: {gh:.3f} s per "
+              f"iteration, peak resident memory of the process {peak_kib / 2**20:.3f} GB; "
+              f"numpy dynamics floor {floor:.2f} s (T calls of f on all points)")
     print(f"\nlinear E-step, dx = 4, du = 2, T = 1000: {1e6 * linear_per_step():.2f} us per time step")
 
 
