@@ -5,7 +5,8 @@ Gauss-Newton polish; i2c_fg.converge), timed, with the noise-free rollout cost o
 ``history.rollout_cost``; and ``i2c_fg.baselines.sqp`` (direct multiple shooting, exact Hessian, IPOPT) from the
 same small random initial actions (0.01 N(0, 1), seed 0). ``casadi_model`` checks the CasADi dynamics and cost
 equal to the library's at random points (1e-12) before IPOPT runs. Prints the cost ratios to the best known, the
-wall times and their ratio, and when i2c's rollout first came within 10 %, 5 %, 1 % of the best known.
+wall times and their ratio, and when i2c's rollout first came within 10 %, 5 %, 1 % of the best known. Both
+solvers are called once on each task before the table (numba's kernels and IPOPT's libraries loaded).
 
     python benchmarks/time_to_solution.py [pendulum cartpole double_cartpole]
 """
@@ -36,6 +37,11 @@ def first_within(history, best: float, factor: float) -> str:
 
 
 def main(names: list[str]) -> None:
+    with warnings.catch_warnings():  # load both from their caches first: first-call times are speed.py's
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for name in names:
+            i2c.I2C(i2c.tasks.make(name)).fit(iterations=2, refine=1, polish=2)
+            i2c.baselines.sqp(i2c.tasks.make(name, horizon=10), seed=0)
     print("| task | i2c rollout / best | i2c fit s | IPOPT cost / best | IPOPT s | time ratio i2c / IPOPT "
           "| i2c within 10 % | 5 % | 1 % |")
     print("|---|---|---|---|---|---|---|---|---|")
