@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import i2c_fg as i2c
-from i2c_fg.rollout import AffineModel, rollout
+from i2c_fg import kernels
+from i2c_fg.rollout import AffineModel, affine_rollouts, rollout
 
 #: Exact arithmetic paths (same operations in another order): round-off only.
 EXACT = 1e-12
@@ -128,3 +129,29 @@ def test_lqr_rollout_is_the_shared_loop_on_the_affine_model():
         ur = lqr.K[t] @ xr + lqr.k[t]
         xr = task.transition(xr[None], ur[None], t)[0]
         assert np.abs(u[t] - ur).max() < EXACT and np.abs(x[t + 1] - xr).max() < 1e-10
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole", "quadcopter"])
+def test_compiled_affine_rollouts_equal_the_python_rollout(name):
+    """rollout.affine_rollouts runs in one compiled call for the built-in (numba) tasks: the same states,
+    actions and costs as the Python rollout of the same controllers through Task.transition."""
+    task = i2c.tasks.make(name)
+    assert kernels.is_compiled(task.dynamics.f)  # so affine_rollouts takes its compiled path
+    T, dx, du = task.horizon, task.dim_x, task.dim_u
+    rng = np.random.default_rng(5)
+    low, high = task.action_limits
+    ubar = rng.uniform(low, high, (T, du))
+    K, k = 0.05 * rng.standard_normal((T, du, dx)), rng.standard_normal((T, du))
+    xbar = task.x0.mean + 0.1 * rng.standard_normal((T + 1, dx))
+    alphas = np.array([1.0, 0.3, 0.01])
+    for clip in (False, True):
+        x, u, costs = affine_rollouts(task, ubar, K, k, xbar, alphas, clip=clip)
+
+        def controller(t, states):
+            a = ubar[t] + alphas[:, None] * k[t] + (states - xbar[t]) @ K[t].T
+            return np.clip(a, low, high) if clip else a
+
+        ref_x, ref_u = rollout(task, controller, np.repeat(task.x0.mean[None], 3, axis=0))
+        np.testing.assert_allclose(x, ref_x, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(u, ref_u, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(costs, task.trajectory_cost(ref_x, ref_u).sum(axis=1), rtol=1e-12)
