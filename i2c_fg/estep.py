@@ -185,7 +185,8 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
     Graphs of the standard shape (initial, control, stage and terminal cost, dynamics) whose nonlinear
     families carry compiled model functions (``compiled``), or are affine, sweep in one compiled call
     (:func:`i2c_fg.kernels.forward_sweep`); every other graph steps in Python around the user's batched
-    functions, one call per factor and step, with the same compiled kernels for the algebra.
+    functions, one call per factor and step, with the same compiled kernels for the algebra
+    (:func:`forward_batch` sweeps several such graphs side by side).
 
     Overflow is not warned about but detected: a non-finite or indefinite covariance raises
     NumericalError at its time step.
@@ -194,7 +195,19 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
         plan = _compiled_plan(graph, backend)
         if plan is not None:
             return _compiled_forward(graph, plan, condition)
-        return _forward(graph, backend, condition)
+        return _evaluate(_forward_steps(graph, backend, condition))
+
+
+def _evaluate(sweep):
+    """Run a Python-stepped sweep (a coroutine that yields ``(key, g, X)`` for every call of a model
+    function g on points X and is sent g(X) back) to its end; returns its result."""
+    try:
+        request = next(sweep)
+        while True:
+            _, g, X = request
+            request = sweep.send(g(X))
+    except StopIteration as stop:
+        return stop.value
 
 
 def _contiguous(*arrays):
@@ -245,8 +258,11 @@ def _control_at(arrays: _ControlArrays | None, family, t: int, mu: np.ndarray):
     return arrays.K[t], arrays.k[t], arrays.S[t]
 
 
-def _point_moments(g, mean: np.ndarray, cov: np.ndarray, rule, dim_y: int, what: str, t: int):
-    """Moments of g under N(mean, cov) from a point-set rule, streamed through the compiled kernel."""
+def _point_moments(g, mean: np.ndarray, cov: np.ndarray, rule, dim_y: int, what: str, t: int, key=None):
+    """Moments of g under N(mean, cov) from a point-set rule, streamed through the compiled kernel.
+
+    A coroutine: it yields ``(key, g, X)`` for the one call of g on the points and is sent g(X)
+    (:func:`_evaluate` makes the call; :func:`forward_batch` stacks the calls of several sweeps)."""
     xi, w_m, w_c = rule
     X, info = kernels.sigma_points(mean, cov, xi)
     if info != 0:
@@ -254,7 +270,7 @@ def _point_moments(g, mean: np.ndarray, cov: np.ndarray, rule, dim_y: int, what:
             X = kernels.points_from_root(mean, sqrt_cov(cov), xi)
         except NumericalError as error:
             raise NumericalError(f"{what} factor: {error.detail}", time_step=t) from None
-    Y = g(X)
+    Y = yield key, g, X
     if not (isinstance(Y, np.ndarray) and Y.dtype == np.float64 and Y.flags.c_contiguous):
         Y = np.ascontiguousarray(Y, dtype=np.float64)
     if Y.shape != (X.shape[0], dim_y):
@@ -267,7 +283,9 @@ def _point_moments(g, mean: np.ndarray, cov: np.ndarray, rule, dim_y: int, what:
     return mu_y, S_y, C_vy
 
 
-def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
+def _forward_steps(graph: ControlGraph, backend, condition: bool):
+    """The Python-stepped forward sweep, as a coroutine over its calls of the model functions (yielded by
+    :func:`_point_moments` with the key (t, family index)); returns the Forward."""
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     d = dx + du
     alpha = graph.alpha
@@ -299,9 +317,9 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
                 prior_mean[t], prior_cov[t] = mu, C
             elif kind == "measurement":
                 if condition:
-                    mu, C, v, L = _measure(family, i, t, mu, C, dx, stacked, rules, backend, records,
-                                           noises[i] if family.is_cost
-                                           else family.noise(t, alpha))
+                    mu, C, v, L = yield from _measure(family, i, t, mu, C, dx, stacked, rules, backend, records,
+                                                      noises[i] if family.is_cost
+                                                      else family.noise(t, alpha))
                     log_lik += kernels.innovation_log_density(v, L)
             elif kind == "dynamics":
                 filt_mean[t], filt_cov[t] = mu, C
@@ -309,7 +327,8 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
                     H, b, Omega = stacked[i]
                     moments = kernels.affine_moments(H[t], b[t], Omega[t], mu, C)
                 elif rules.get(d) is not None:
-                    moments = _point_moments(family.function(t), mu, C, rules[d], dx, "dynamics", t)
+                    moments = yield from _point_moments(family.function(t), mu, C, rules[d], dx, "dynamics", t,
+                                                        (t, i))
                     records[i].append((*moments, mu, C))
                 else:
                     moments = family.moments(t, mu, C, backend)
@@ -338,7 +357,8 @@ def _forward(graph: ControlGraph, backend, condition: bool) -> Forward:
 
 
 def _measure(family, i, t, mu, C, dx, stacked, rules, backend, records, noise):
-    """Condition the belief (tau_t, or x_T at the end) on one measurement family's factor at t."""
+    """Condition the belief (tau_t, or x_T at the end) on one measurement family's factor at t (a coroutine
+    over the call of its function, as :func:`_point_moments`)."""
     n = mu.shape[0]
     sub = family.on_state and n > dx  # a measurement of x_t while the belief is over tau_t
     mean_in, cov_in = (mu[:dx], np.ascontiguousarray(C[:dx, :dx])) if sub else (mu, C)
@@ -349,8 +369,8 @@ def _measure(family, i, t, mu, C, dx, stacked, rules, backend, records, noise):
     else:
         rule = rules.get(mean_in.shape[0])
         if rule is not None and family.is_cost:
-            moments = _point_moments(family.function(t), mean_in, cov_in, rule, family.measurement.rows,
-                                     family.name, t)
+            moments = yield from _point_moments(family.function(t), mean_in, cov_in, rule, family.measurement.rows,
+                                                family.name, t, (t, i))
         else:
             moments = _contiguous(*family.moments(t, mean_in, cov_in, backend))
         records[i].append((*moments, mean_in, cov_in))
@@ -668,7 +688,11 @@ def estep(graph: ControlGraph, backend=None, smoother: str = "information") -> t
     """
     if smoother not in SMOOTHERS:
         raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
-    fwd = forward(graph, backend)
+    return _backward(graph, backend, smoother, forward(graph, backend))
+
+
+def _backward(graph: ControlGraph, backend, smoother: str, fwd: Forward) -> tuple[Posterior, Forward]:
+    """The E-step after its forward sweep: the backward pass and the posterior's expected costs."""
     if smoother == "information":
         smoothed = information_smoother(graph, fwd.linearization)
     elif smoother == "gtsam":
@@ -678,6 +702,91 @@ def estep(graph: ControlGraph, backend=None, smoother: str = "information") -> t
         smoothed = Smoothed(mean, cov, Gaussian(fwd.terminal_mean, fwd.terminal_cov),
                             _policy(*_conditional(mean, cov, graph.dim_x)))
     return _posterior(graph, backend, smoothed, fwd.log_likelihood), fwd
+
+
+def estep_batch(graphs, backend=None, smoother: str = "information") -> list:
+    """E-steps of several graphs of one task (the same families but for the control prior and alpha), the
+    forward sweeps side by side (:func:`forward_batch`): for each graph, (posterior, forward messages)
+    equal to :func:`estep`'s, or the exception its E-step raised (the others go on)."""
+    if smoother not in SMOOTHERS:
+        raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
+    out = []
+    for graph, fwd in zip(graphs, forward_batch(graphs, backend)):
+        if isinstance(fwd, Exception):
+            out.append(fwd)
+            continue
+        try:
+            out.append(_backward(graph, backend, smoother, fwd))
+        except Exception as error:  # this graph's failure; the caller decides what it means
+            out.append(error)
+    return out
+
+
+def forward_batch(graphs, backend=None) -> list:
+    """The forward sweeps of several graphs of one task side by side: a step's call of a model function is
+    made once on the stacked points of every sweep at that call (the function is batched over rows, so
+    each sweep sees the rows it would get on its own); graphs that sweep compiled run on their own. For
+    each graph its Forward, or the exception its sweep raised (the others go on). When a stacked call
+    raises, or returns no array of the stacked rows, each sweep's call is made on its own, so that a
+    failure is its own sweep's."""
+    out: list = [None] * len(graphs)
+    sweeps, requests = {}, {}
+
+    def advance(j: int, Y=None, error: Exception | None = None, first: bool = False) -> None:
+        sweep = sweeps[j]
+        try:
+            if first:
+                requests[j] = next(sweep)
+            elif error is not None:
+                requests[j] = sweep.throw(error)
+            else:
+                requests[j] = sweep.send(Y)
+        except StopIteration as stop:
+            out[j] = stop.value
+        except Exception as failure:  # this sweep's; the others go on
+            out[j] = failure
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        for j, graph in enumerate(graphs):
+            plan = _compiled_plan(graph, backend)
+            if plan is not None:
+                try:
+                    out[j] = _compiled_forward(graph, plan, True)
+                except Exception as error:
+                    out[j] = error
+            else:
+                sweeps[j] = _forward_steps(graph, backend, True)
+                advance(j, first=True)
+        while requests:
+            calls: dict[tuple, list[int]] = {}
+            for j in sorted(requests):
+                key, _, points = requests[j]
+                calls.setdefault((key, points.shape), []).append(j)
+            now = {j: requests.pop(j) for j in list(requests)}
+            for members in calls.values():
+                for j, (Y, error) in zip(members, _stacked_call([now[j] for j in members])):
+                    advance(j, Y, error)
+    return out
+
+
+def _stacked_call(requests) -> list[tuple]:
+    """(g(X), None) or (None, error) for each request (key, g, X) of one family's call at one step: one call
+    of the first request's g on the stacked X's, or one call each when that fails."""
+    g, n = requests[0][1], requests[0][2].shape[0]
+    if len(requests) > 1:
+        try:
+            Y = g(np.concatenate([points for _, _, points in requests]))
+        except Exception:
+            Y = None
+        if isinstance(Y, np.ndarray) and Y.ndim == 2 and Y.shape[0] == n * len(requests):
+            return [(Y[k * n:(k + 1) * n], None) for k in range(len(requests))]
+    answers = []
+    for _, g_k, points in requests:
+        try:
+            answers.append((g_k(points), None))
+        except Exception as error:
+            answers.append((None, error))
+    return answers
 
 
 def _conditional(mean: np.ndarray, cov: np.ndarray, dx: int):
@@ -732,8 +841,8 @@ def _expected_cost(family, steps, mean: np.ndarray, cov: np.ndarray, backend) ->
     out = np.empty(len(steps))
     for i, t in enumerate(steps):
         m, P = _contiguous(mean[i], cov[i])
-        mu_y, S_y, _ = _point_moments(family.function(int(t)), m, P, rule, family.measurement.rows, family.name,
-                                      int(t))
+        mu_y, S_y, _ = _evaluate(_point_moments(family.function(int(t)), m, P, rule, family.measurement.rows,
+                                                family.name, int(t)))
         e = family.target(int(t)) - mu_y
         out[i] = e @ e + np.trace(S_y)
     return out
