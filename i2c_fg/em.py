@@ -30,11 +30,13 @@ history records beta_i and the KL of the returned policy's closed-loop terminal 
 
 from __future__ import annotations
 
+import copy
 import sys
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple, Protocol
 
 import gtsam
@@ -43,11 +45,12 @@ import numpy as np
 from . import _checks
 from .converge import polish as polish_plan
 from .converge import rollout_cost
-from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_estep, terminal_kl
-from .estep import SMOOTHERS, Posterior, estep, prior_marginals
+from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_kl
+from .estep import SMOOTHERS, Posterior, prior_marginals
 from .gaussian import Gaussian, NumericalError
 from .graph import ControlGraph, Linearization
 from .inference import resolve
+from .multistart import EStepRequest, Starts, drive, fit_starts, start_priors
 from .policy import ExpertPolicy, LinearGaussianPolicy
 from .problem import Settings, Task
 
@@ -216,7 +219,8 @@ class I2CResult(NamedTuple):
     history: per-iteration records; alpha: the value after the last M-step;
     prior: the control prior the next E-step would use; graph: the graph of the last E-step
     (with the prior and alpha it used; for covariance control the graph without the terminal distribution,
-    which its E-step sets as x_T's marginal); linearization: that E-step's linear forms."""
+    which its E-step sets as x_T's marginal); linearization: that E-step's linear forms; starts: every
+    start of a multi-start fit (``I2C(task, starts=...)``; this result is the best of them), else None."""
 
     policy: LinearGaussianPolicy
     posterior: Posterior
@@ -225,6 +229,7 @@ class I2CResult(NamedTuple):
     prior: LinearGaussianPolicy | ExpertPolicy
     graph: ControlGraph
     linearization: Linearization
+    starts: Starts | None = None
 
     def factor_graph(self) -> gtsam.GaussianFactorGraph:
         """The ``gtsam.GaussianFactorGraph`` of the last E-step: GTSAM's ``optimize()`` and ``Marginals`` on it
@@ -245,13 +250,24 @@ class I2C:
     "information" (default), "rts" or "gtsam"; stochastic: plan with the model's process noise (True) or
     certainty-equivalent (False); beta: the annealing schedule of a terminal distribution (a
     :class:`~i2c_fg.covariance.BetaSchedule`, e.g. ``HarmonicBeta()``; default: :func:`default_beta`).
+
+    Multi-start (:mod:`i2c_fg.multistart`): ``starts=B`` makes ``fit`` run B independent fits of the task
+    in lock step and return the one with the lowest final noise-free rollout cost, with every start in
+    ``result.starts``. Start 0 is the ordinary fit from ``control_prior``; starts 1..B-1 draw their prior
+    means k_t ~ N(k_t, spread^2 Sigma_t) from it with ``seed`` (an int or a ``numpy.random.Generator``;
+    default 0; ``spread`` default :data:`~i2c_fg.multistart.SPREAD`). ``starts`` may instead be a
+    sequence of control priors (Gaussians or LinearGaussianPolicy), the priors of starts 1.. .
+    ``batched`` (default True) evaluates the user's functions once per step on the stacked points of all
+    starts (the same numbers as separate fits); False runs each start's E-step on its own.
     """
 
     def __init__(self, task: Task, inference: str | object | None = None, alpha: float | None = None,
                  alpha_update: str | AlphaUpdate | None = None,
                  control_prior: Gaussian | LinearGaussianPolicy | None = None, controller: str | None = None,
                  smoother: str = "information", stochastic: bool | None = None,
-                 beta: BetaSchedule | None = None) -> None:
+                 beta: BetaSchedule | None = None, starts: int | Sequence | None = None,
+                 seed: int | np.random.Generator | None = None, spread: float | None = None,
+                 batched: bool = True) -> None:
         if not isinstance(task, Task):
             raise ValueError(f"task must be an i2c_fg.Task (e.g. i2c_fg.tasks.make('linear')), "
                              f"got {type(task).__name__}")
@@ -293,6 +309,11 @@ class I2C:
         self.beta = beta
         self.prior = initial_prior(task, control_prior)
         self.graph = ControlGraph.from_task(task, self.prior, self.alpha, stochastic=stochastic)
+        #: The initial control prior of every start (None: the ordinary single fit).
+        self.starts = start_priors(self.prior, starts, seed, spread, partial(initial_prior, task))
+        if not isinstance(batched, bool):
+            raise ValueError(f"batched must be True or False, got {batched!r}")
+        self.batched = batched
 
     def fit(self, iterations: int | None = None, progress: bool = False, tol: float | None = None,
             callback: Callable[[int, Posterior, float], None] | None = None, refine: int | None = None,
@@ -320,6 +341,12 @@ class I2C:
         Raises NumericalError naming the (1-based) iteration and the time step when a covariance
         loses definiteness, a value becomes non-finite or the user's functions fail numerically; its
         ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none).
+
+        With ``starts`` (see the class), every start runs these phases in lock step, one iteration of each
+        per round: ``max_time`` bounds them all together, progress lines carry a "start b/B" tag (and one
+        line per start closes the fit), ``callback`` is called after every start's iteration, and a start
+        that fails numerically is reported in ``result.starts.errors`` while the others go on;
+        NumericalError is raised only when every start fails.
         """
         settings = self.task.settings
         iterations = _checks.positive_int("iterations", settings.iterations if iterations is None else iterations)
@@ -329,7 +356,24 @@ class I2C:
             tol = _checks.positive_float("tol", tol)
         if max_time is not None:
             max_time = _checks.positive_float("max_time", max_time)
-        run = _Run(self, progress, callback, max_time, iterations + refine + (1 if polish else 0))
+        total = iterations + refine + (1 if polish else 0)
+        if self.starts is None:
+            result = drive(self._phases(_Run(self, progress, callback, max_time, total), iterations, refine, polish,
+                                        tol))
+        else:
+            started, B, runs = time.perf_counter(), len(self.starts), []
+            for b, prior in enumerate(self.starts):
+                start = self._start(prior)
+                run = _Run(start, progress, callback, max_time, total, started, f"start {b}/{B}  ")
+                runs.append(start._phases(run, iterations, refine, polish, tol))
+            result = fit_starts(runs, self.starts, self.batched, progress)
+        _warn_if_plan_disagrees(result)
+        return result
+
+    def _phases(self, run: _Run, iterations: int, refine: int, polish: int, tol: float | None):
+        """The phases of ``fit`` as a coroutine: it yields every E-step it needs (an
+        :class:`~i2c_fg.multistart.EStepRequest`), is sent back its (posterior, forward messages) or thrown
+        its error, and returns the result (:func:`~i2c_fg.multistart.drive` runs it)."""
         try:
             alpha = self.alpha_update.start(self.alpha, self.graph.with_prior(self.prior, self.alpha), self.backend)
         except (NumericalError, np.linalg.LinAlgError) as error:
@@ -338,20 +382,26 @@ class I2C:
         for _ in range(iterations):
             if run.out_of_time():
                 break
-            alpha, prior = run.iterate(prior, alpha, self.controller, self.alpha_update, "em")
+            alpha, prior = yield from run.iterate(prior, alpha, self.controller, self.alpha_update, "em")
             if tol is not None and run.rollout_change() <= tol:
                 break
         best_rollout, stalled = run.last_rollout(), 0
         for _ in range(refine):
             if run.out_of_time() or stalled >= REFINE_PATIENCE:
                 break
-            alpha, prior = run.iterate(prior, alpha, "feedback", FixedAlpha(), "refine")
+            alpha, prior = yield from run.iterate(prior, alpha, "feedback", FixedAlpha(), "refine")
             stalled = stalled + 1 if not run.last_rollout() < best_rollout * (1.0 - REFINE_TOL) else 0
             best_rollout = min(best_rollout, run.last_rollout())
         if polish and self.task.terminal_distribution is None and not run.out_of_time() and run.result is not None:
-            run.polish(polish, alpha)
-        _warn_if_plan_disagrees(run.result)
+            yield from run.polish(polish, alpha)
         return run.result
+
+    def _start(self, prior: LinearGaussianPolicy) -> I2C:
+        """This solver with another initial control prior: one start of a multi-start fit, which is exactly
+        the ordinary fit of ``I2C(task, control_prior=prior, ...)``."""
+        solver = copy.copy(self)
+        solver.starts, solver.prior, solver.graph = None, prior, self.graph.with_prior(prior, self.alpha)
+        return solver
 
 
 #: The refine phase stops after this many iterations without a rollout cost REFINE_TOL (relative) lower
@@ -365,10 +415,11 @@ PLAN_ROLLOUT_FACTOR = 10.0
 class _Run:
     """The mutable state of one ``fit``: records, the current and best results, progress and timing."""
 
-    def __init__(self, solver: I2C, progress: bool, callback, max_time: float | None, total: int) -> None:
+    def __init__(self, solver: I2C, progress: bool, callback, max_time: float | None, total: int,
+                 started: float | None = None, tag: str = "") -> None:
         self.solver, self.task, self.progress, self.callback = solver, solver.task, progress, callback
-        self.max_time, self.total = max_time, total
-        self.started = time.perf_counter()
+        self.max_time, self.total, self.tag = max_time, total, tag
+        self.started = time.perf_counter() if started is None else started
         self.records: list[tuple] = []
         self.phases: list[str] = []
         self.graph = solver.graph
@@ -389,7 +440,7 @@ class _Run:
         return abs(now - previous) / max(abs(previous), 1e-300)
 
     def iterate(self, prior, alpha: float, controller: str, alpha_update, phase: str):
-        """One E-step and M-step; returns the next (alpha, prior)."""
+        """One E-step (requested from the driver) and M-step; returns the next (alpha, prior)."""
         solver, i = self.solver, len(self.records) + 1
         start = time.perf_counter()
         try:
@@ -397,9 +448,7 @@ class _Run:
             graph = self.graph.with_prior(prior, alpha)
             if self.covariance:
                 graph = graph.with_beta(beta)
-                posterior, fwd = terminal_estep(graph, solver.backend)
-            else:
-                posterior, fwd = estep(graph, solver.backend, solver.smoother)
+            posterior, fwd = yield EStepRequest(graph, solver.backend, solver.smoother, self.covariance)
             if not np.isfinite(posterior.total_cost):
                 raise NumericalError("non-finite expected cost in the posterior")
             new_alpha = alpha_update.update(alpha, posterior)
@@ -421,7 +470,7 @@ class _Run:
             if not polished.cost < self.last_rollout():
                 return
             graph = self.graph.with_prior(polished.prior, alpha)
-            posterior, fwd = estep(graph, solver.backend, solver.smoother)
+            posterior, fwd = yield EStepRequest(graph, solver.backend, solver.smoother)
             achieved = _rollout_cost(self.task, posterior.policy())
         except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
             raise _located(error, i, self.best) from error
@@ -444,7 +493,7 @@ class _Run:
         if self.progress:
             extra = f"  beta {beta:8.4g}  KL(x_T) {kl:10.4g}" if self.covariance else ""
             tag = "" if phase == "em" else f" {phase}"
-            print(f"iter {i:4d}/{self.total}  cost {posterior.total_cost:12.6g}  rollout {achieved:12.6g}  "
+            print(f"{self.tag}iter {i:4d}/{self.total}  cost {posterior.total_cost:12.6g}  rollout {achieved:12.6g}  "
                   f"alpha {alpha:10.4g}  log p(z*) {posterior.log_likelihood:12.6g}{extra}  "
                   f"{1e3 * elapsed:8.2f} ms{tag}", file=sys.stderr)
         if self.callback is not None:

@@ -21,7 +21,7 @@ LAYERS = {
     "graph": ["graph", "nonlinear_graph"],
     # the baselines need only the problem layer; EM's convergence phase uses their Gauss-Newton recursion
     "estep": ["estep", "baselines"],
-    "em": ["em", "covariance", "converge"],
+    "em": ["em", "covariance", "converge", "multistart"],
     "edges": ["evaluate", "plant", "plotting", "mpc", "estimation", "sweep", "sweeps", "studies",
               "cli", "__main__", "__init__"],
 }

@@ -1,0 +1,244 @@
+"""Multi-start EM: B independent fits of one task in lock step, the best one kept.
+
+Start b is the ordinary fit (:meth:`i2c_fg.I2C.fit`, every phase) from its own initial control prior:
+
+    pi^0_t(u | x) = N(K_t x + k_t, Sigma_t)                          (the solver's control prior)
+    pi^b_t(u | x) = N(K_t x + k_t + spread L_t eps^b_t, Sigma_t),    L_t L_t^T = Sigma_t,  eps^b_t ~ N(0, I)
+
+for b = 1..B-1 (the prior means drawn from the prior itself, scaled by ``spread``; one seeded
+``numpy.random.Generator`` draws eps^1, eps^2, ... in that order, so start b's prior does not depend on
+B), or priors the user gives. The result is the start with the lowest final noise-free rollout cost
+(``history.rollout_cost[-1]``, the measure ``fit`` itself monitors); ties go to the lower index, so the
+ordinary fit (start 0) wins unless another start is strictly better.
+
+Each start's fit is a coroutine (``I2C._phases``) that yields every E-step it needs as an
+:class:`EStepRequest`. :func:`drive` answers one coroutine's requests in turn (that is the ordinary
+fit); :func:`fit_starts` advances all B coroutines to their next request, answers the round's requests
+together, and repeats until every start has returned or failed. Answering a round together is where the
+starts are batched: forward sweeps that step in Python around the user's functions run side by side,
+one call of each function per step on the stacked points of all starts
+(:func:`i2c_fg.estep.forward_batch`), which gives the numbers of B separate sweeps. A start whose
+E-step or M-step fails numerically (NumericalError) is reported and dropped; the others go on.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Generator, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from . import _checks
+from .covariance import terminal_estep
+from .estep import estep, estep_batch
+from .gaussian import NumericalError
+from .graph import ControlGraph
+from .policy import LinearGaussianPolicy
+
+#: The default scale of the perturbation of starts 1.. (in prior standard deviations; see the module
+#: docstring). Measured on the double cart-pole (``benchmarks/multistart.py``).
+SPREAD = 1.0
+
+
+class EStepRequest(NamedTuple):
+    """One E-step a fit needs: the graph, the backend and backward pass; ``terminal`` for covariance
+    control's :func:`~i2c_fg.covariance.terminal_estep` (the terminal marginal set, then RTS)."""
+
+    graph: ControlGraph
+    backend: Any
+    smoother: str
+    terminal: bool = False
+
+    def compute(self):
+        """(posterior, forward messages) of this E-step, computed on its own."""
+        if self.terminal:
+            return terminal_estep(self.graph, self.backend)
+        return estep(self.graph, self.backend, self.smoother)
+
+
+class Starts(NamedTuple):
+    """Every start of a multi-start fit, start 0 first (B entries each).
+
+    priors: each start's initial control prior; rollout_cost [B]: the final noise-free rollout cost of
+    each start's result (inf for a start that failed or ran no iteration); best: the index of the
+    returned result; results: each start's I2CResult (None when it failed: see errors); errors: the
+    NumericalError of each failed start (None otherwise; its ``result`` holds the start's best iterate);
+    time [R] and active [R]: the wall time (s) of each lock-step round (one iteration of every start still
+    running) and how many starts it served.
+    """
+
+    priors: tuple[LinearGaussianPolicy, ...]
+    rollout_cost: np.ndarray
+    best: int
+    results: tuple
+    errors: tuple[NumericalError | None, ...]
+    time: np.ndarray
+    active: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.priors)
+
+    @property
+    def failed(self) -> tuple[int, ...]:
+        """The indices of the starts that failed."""
+        return tuple(b for b, error in enumerate(self.errors) if error is not None)
+
+
+# --- the starts' priors (validated at the boundary) -------------------------------------------------
+
+def start_priors(base: LinearGaussianPolicy, starts, seed, spread, as_prior: Callable[[Any], LinearGaussianPolicy]):
+    """The initial control prior of every start, or None for the ordinary single fit (``starts`` None).
+
+    base: the solver's prior (start 0); starts: B (an integer >= 1: starts 1..B-1 perturb base as in the
+    module docstring) or a non-empty sequence of control priors for starts 1.., each made a policy by
+    ``as_prior`` (which validates it); seed: an integer >= 0 or a numpy Generator (default 0), and spread
+    > 0 (default SPREAD), only with an integer B. Raises ValueError naming what was wrong.
+    """
+    if starts is None:
+        if seed is not None or spread is not None:
+            raise ValueError("seed and spread draw the priors of a multi-start; pass starts=B with them "
+                             f"(got starts=None, seed={seed!r}, spread={spread!r})")
+        return None
+    if isinstance(starts, (int, np.integer)) and not isinstance(starts, bool):
+        B = _checks.positive_int("starts", starts)
+        rng = _generator(seed)
+        spread = SPREAD if spread is None else _checks.positive_float("spread", spread)
+        L = np.linalg.cholesky(base.cov)  # base.cov is validated positive definite
+        eps = rng.standard_normal((B - 1, *base.k.shape))
+        return (base, *(LinearGaussianPolicy(base.K, base.k + spread * np.einsum("tij,tj->ti", L, e), base.cov)
+                        for e in eps))
+    if isinstance(starts, (str, bytes)) or not isinstance(starts, Sequence):
+        raise ValueError(f"starts must be a positive integer B or a sequence of control priors (Gaussian or "
+                         f"LinearGaussianPolicy) for starts 1.., got {type(starts).__name__}")
+    if seed is not None or spread is not None:
+        raise ValueError("seed and spread draw perturbed priors for starts=B; with a sequence of priors they are "
+                         f"unused (got seed={seed!r}, spread={spread!r})")
+    if len(starts) == 0:
+        raise ValueError("starts as a sequence gives the control priors of starts 1.. (start 0 is the solver's "
+                         "own prior) and must not be empty")
+    priors = [base]
+    for b, prior in enumerate(starts, 1):
+        try:
+            priors.append(as_prior(prior))
+        except ValueError as error:
+            raise ValueError(f"starts[{b - 1}] (the prior of start {b}): {error}") from None
+    return tuple(priors)
+
+
+def _generator(seed) -> np.random.Generator:
+    if seed is None:
+        return np.random.default_rng(0)
+    if isinstance(seed, np.random.Generator):
+        return seed
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0 or a numpy.random.Generator, got {seed!r}")
+    return np.random.default_rng(int(seed))
+
+
+# --- driving the fit coroutines ---------------------------------------------------------------------
+
+Run = Generator[EStepRequest, Any, Any]
+
+
+def drive(run: Run):
+    """Run one fit coroutine to its end, computing each E-step it requests on its own (an E-step's error is
+    thrown into the coroutine, which locates it); returns the coroutine's result."""
+    try:
+        request = next(run)
+        while True:
+            answer, error = _attempt(request.compute)
+            request = run.send(answer) if error is None else run.throw(error)
+    except StopIteration as stop:
+        return stop.value
+
+
+def _attempt(compute: Callable[[], Any]) -> tuple[Any, Exception | None]:
+    try:
+        return compute(), None
+    except Exception as error:  # handed to the coroutine that asked, which decides what it means
+        return None, error
+
+
+def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batched: bool, progress: bool):
+    """Run the starts' fit coroutines in lock step (module docstring) and return the best start's result
+    with the report of every start as its ``starts`` (None when no start ran an iteration, as ``fit``).
+
+    batched: answer a round's Python-stepped forward sweeps together (:func:`answer_round`). progress:
+    print a line per failed start and one per start at the end (the runs tag their own iteration lines).
+    Raises NumericalError when every start fails (start 0's error, its result carrying the report).
+    """
+    B = len(runs)
+    results: list = [None] * B
+    errors: list[NumericalError | None] = [None] * B
+    pending: dict[int, EStepRequest] = {}
+
+    def advance(b: int, answer=None, error: Exception | None = None, first: bool = False) -> None:
+        run = runs[b]
+        try:
+            if first:
+                request = next(run)
+            elif error is not None:
+                request = run.throw(error)
+            else:
+                request = run.send(answer)
+        except StopIteration as stop:
+            results[b] = stop.value
+        except NumericalError as failure:
+            errors[b] = failure
+            if progress:
+                print(f"start {b}/{B}  failed: {failure}", file=sys.stderr)
+        else:
+            pending[b] = request
+
+    for b in range(B):
+        advance(b, first=True)
+    times, active = [], []
+    while pending:
+        started = time.perf_counter()
+        live = sorted(pending)
+        answers = answer_round([pending.pop(b) for b in live], batched)
+        for b, (answer, error) in zip(live, answers):
+            advance(b, answer, error)
+        times.append(time.perf_counter() - started)
+        active.append(len(live))
+    cost = np.array([np.inf if r is None else float(r.history.rollout_cost[-1]) for r in results])
+    ran = [b for b in range(B) if results[b] is not None]
+    best = min(ran, key=lambda b: (cost[b], b)) if ran else 0
+    report = Starts(tuple(priors), cost, best, tuple(results), tuple(errors), np.array(times),
+                    np.array(active, dtype=int))
+    if progress:
+        for b in range(B):
+            state = (f"failed at EM iteration {errors[b].iteration}" if errors[b] is not None
+                     else "ran no iteration" if results[b] is None
+                     else f"final rollout {cost[b]:12.6g}  {results[b].history.iterations} iterations")
+            print(f"start {b}/{B}  {state}" + ("  (best)" if ran and b == best else ""), file=sys.stderr)
+    if all(error is not None for error in errors):
+        first = errors[0]
+        partial = None if first.result is None else first.result._replace(starts=report)
+        raise NumericalError(f"every one of the {B} starts failed; start 0: {first.detail}", first.time_step,
+                             first.iteration, partial)
+    if not ran:
+        return None
+    return results[best]._replace(starts=report)
+
+
+def answer_round(requests: Sequence[EStepRequest], batched: bool) -> list[tuple[Any, Exception | None]]:
+    """(answer, error) for each request of a round. Batched: the requests of plain E-steps on one backend
+    and backward pass go through :func:`i2c_fg.estep.estep_batch` together (the same numbers as one by
+    one); the rest, and every request when not batched, are computed on their own."""
+    out: list = [None] * len(requests)
+    groups: dict[tuple, list[int]] = {}
+    for j, request in enumerate(requests):
+        if batched and not request.terminal:
+            groups.setdefault((id(request.backend), request.smoother), []).append(j)
+        else:
+            out[j] = _attempt(request.compute)
+    for members in groups.values():
+        first = requests[members[0]]
+        answers = estep_batch([requests[j].graph for j in members], first.backend, first.smoother)
+        for j, answer in zip(members, answers):
+            out[j] = (None, answer) if isinstance(answer, Exception) else (answer, None)
+    return out
