@@ -50,7 +50,7 @@ from .estep import SMOOTHERS, Posterior, prior_marginals
 from .gaussian import Gaussian, NumericalError
 from .graph import ControlGraph, Linearization
 from .inference import resolve
-from .multistart import EStepRequest, Starts, drive, fit_starts, start_priors
+from .multistart import EStepRequest, RolloutRequest, Starts, drive, fit_starts, start_priors
 from .policy import ExpertPolicy, LinearGaussianPolicy
 from .problem import Settings, Task
 
@@ -371,9 +371,9 @@ class I2C:
         return result
 
     def _phases(self, run: _Run, iterations: int, refine: int, polish: int, tol: float | None):
-        """The phases of ``fit`` as a coroutine: it yields every E-step it needs (an
-        :class:`~i2c_fg.multistart.EStepRequest`), is sent back its (posterior, forward messages) or thrown
-        its error, and returns the result (:func:`~i2c_fg.multistart.drive` runs it)."""
+        """The phases of ``fit`` as a coroutine: it yields every E-step and rollout cost it needs (an
+        :class:`~i2c_fg.multistart.EStepRequest` or :class:`~i2c_fg.multistart.RolloutRequest`), is sent back
+        the answer or thrown its error, and returns the result (:func:`~i2c_fg.multistart.drive` runs it)."""
         try:
             alpha = self.alpha_update.start(self.alpha, self.graph.with_prior(self.prior, self.alpha), self.backend)
         except (NumericalError, np.linalg.LinAlgError) as error:
@@ -440,7 +440,8 @@ class _Run:
         return abs(now - previous) / max(abs(previous), 1e-300)
 
     def iterate(self, prior, alpha: float, controller: str, alpha_update, phase: str):
-        """One E-step (requested from the driver) and M-step; returns the next (alpha, prior)."""
+        """One E-step and M-step (the E-step and the rollout cost requested from the driver); returns the next
+        (alpha, prior)."""
         solver, i = self.solver, len(self.records) + 1
         start = time.perf_counter()
         try:
@@ -454,7 +455,7 @@ class _Run:
             new_alpha = alpha_update.update(alpha, posterior)
             new_prior = CONTROLLERS[controller](posterior, prior)
             kl = terminal_kl(self.task, posterior.policy(), solver.backend) if self.covariance else float("nan")
-            achieved = _rollout_cost(self.task, posterior.policy())
+            achieved = yield RolloutRequest(self.task, posterior.policy(), _rollout_cost)
         except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
             raise _located(error, i, self.best) from error
         self._record(i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved,
@@ -471,7 +472,7 @@ class _Run:
                 return
             graph = self.graph.with_prior(polished.prior, alpha)
             posterior, fwd = yield EStepRequest(graph, solver.backend, solver.smoother)
-            achieved = _rollout_cost(self.task, posterior.policy())
+            achieved = yield RolloutRequest(self.task, posterior.policy(), _rollout_cost)
         except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
             raise _located(error, i, self.best) from error
         if not achieved < self.last_rollout():

@@ -12,13 +12,16 @@ B), or priors the user gives. The result is the start with the lowest final nois
 ordinary fit (start 0) wins unless another start is strictly better.
 
 Each start's fit is a coroutine (``I2C._phases``) that yields every E-step it needs as an
-:class:`EStepRequest`. :func:`drive` answers one coroutine's requests in turn (that is the ordinary
+:class:`EStepRequest` and every noise-free rollout cost of its posterior controller (the monitor) as a
+:class:`RolloutRequest`. :func:`drive` answers one coroutine's requests in turn (that is the ordinary
 fit); :func:`fit_starts` advances all B coroutines to their next request, answers the round's requests
 together, and repeats until every start has returned or failed. Answering a round together is where the
-starts are batched: forward sweeps that step in Python around the user's functions run side by side,
-one call of each function per step on the stacked points of all starts
-(:func:`i2c_fg.estep.forward_batch`), which gives the numbers of B separate sweeps. A start whose
-E-step or M-step fails numerically (NumericalError) is reported and dropped; the others go on.
+starts are batched, for models that step in Python (the user's numpy functions; a numba model already
+sweeps and rolls out compiled, start by start): the forward sweeps run side by side, one call of each
+function per step on the stacked points of all starts (:func:`i2c_fg.estep.forward_batch`), and so do
+the rollouts, one call of f per step on the B states. Both give the numbers of B separate fits (the
+functions are batched over rows). A start whose E-step or M-step fails numerically (NumericalError) is
+reported and dropped; the others go on.
 """
 
 from __future__ import annotations
@@ -30,12 +33,14 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from . import _checks
+from . import _checks, kernels
 from .covariance import terminal_estep
 from .estep import estep, estep_batch
 from .gaussian import NumericalError
 from .graph import ControlGraph
 from .policy import LinearGaussianPolicy
+from .problem import FunctionDynamics, Task
+from .rollout import rollout
 
 #: The default scale of the perturbation of starts 1.. (in prior standard deviations; see the module
 #: docstring). Measured on the double cart-pole (``benchmarks/multistart.py``).
@@ -58,6 +63,18 @@ class EStepRequest(NamedTuple):
         return estep(self.graph, self.backend, self.smoother)
 
 
+class RolloutRequest(NamedTuple):
+    """The fit's monitor: ``measure(task, policy)``, the noise-free rollout cost of the policy's mean from the
+    mean x_0 (inf when the rollout overflows)."""
+
+    task: Task
+    policy: LinearGaussianPolicy
+    measure: Callable[[Task, LinearGaussianPolicy], float]
+
+    def compute(self) -> float:
+        return self.measure(self.task, self.policy)
+
+
 class Starts(NamedTuple):
     """Every start of a multi-start fit, start 0 first (B entries each).
 
@@ -65,8 +82,8 @@ class Starts(NamedTuple):
     each start's result (inf for a start that failed or ran no iteration); best: the index of the
     returned result; results: each start's I2CResult (None when it failed: see errors); errors: the
     NumericalError of each failed start (None otherwise; its ``result`` holds the start's best iterate);
-    time [R] and active [R]: the wall time (s) of each lock-step round (one iteration of every start still
-    running) and how many starts it served.
+    time [R] and active [R]: the wall time (s) of each lock-step iteration (an E-step, M-step and rollout
+    of every start still running) and how many starts it served.
     """
 
     priors: tuple[LinearGaussianPolicy, ...]
@@ -199,11 +216,14 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
     while pending:
         started = time.perf_counter()
         live = sorted(pending)
-        answers = answer_round([pending.pop(b) for b in live], batched)
-        for b, (answer, error) in zip(live, answers):
+        requests = [pending.pop(b) for b in live]
+        estep_round = any(isinstance(r, EStepRequest) for r in requests)
+        for b, (answer, error) in zip(live, answer_round(requests, batched)):
             advance(b, answer, error)
-        times.append(time.perf_counter() - started)
-        active.append(len(live))
+        if estep_round or not times:  # an iteration starts with the E-steps (its rollouts follow)
+            times.append(0.0)
+            active.append(len(live))
+        times[-1] += time.perf_counter() - started
     cost = np.array([np.inf if r is None else float(r.history.rollout_cost[-1]) for r in results])
     ran = [b for b in range(B) if results[b] is not None]
     best = min(ran, key=lambda b: (cost[b], b)) if ran else 0
@@ -225,20 +245,59 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
     return results[best]._replace(starts=report)
 
 
-def answer_round(requests: Sequence[EStepRequest], batched: bool) -> list[tuple[Any, Exception | None]]:
-    """(answer, error) for each request of a round. Batched: the requests of plain E-steps on one backend
-    and backward pass go through :func:`i2c_fg.estep.estep_batch` together (the same numbers as one by
-    one); the rest, and every request when not batched, are computed on their own."""
+def answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception | None]]:
+    """(answer, error) for each request of a round. Batched: plain E-steps on one backend and backward pass
+    go through :func:`i2c_fg.estep.estep_batch` together, and rollouts of one Python-stepped task and
+    measure through :func:`rollout_costs` (the same numbers as one by one); the rest, and every request
+    when not batched, are computed on their own."""
     out: list = [None] * len(requests)
-    groups: dict[tuple, list[int]] = {}
+    esteps: dict[tuple, list[int]] = {}
+    rollouts: dict[tuple, list[int]] = {}
     for j, request in enumerate(requests):
-        if batched and not request.terminal:
-            groups.setdefault((id(request.backend), request.smoother), []).append(j)
+        if batched and isinstance(request, EStepRequest) and not request.terminal:
+            esteps.setdefault((id(request.backend), request.smoother), []).append(j)
+        elif batched and isinstance(request, RolloutRequest) and _python_stepped(request.task):
+            rollouts.setdefault((id(request.task), request.measure), []).append(j)
         else:
             out[j] = _attempt(request.compute)
-    for members in groups.values():
+    for members in esteps.values():
         first = requests[members[0]]
         answers = estep_batch([requests[j].graph for j in members], first.backend, first.smoother)
         for j, answer in zip(members, answers):
             out[j] = (None, answer) if isinstance(answer, Exception) else (answer, None)
+    for members in rollouts.values():
+        for j, answer in zip(members, rollout_costs([requests[j] for j in members])):
+            out[j] = answer
     return out
+
+
+def _python_stepped(task: Task) -> bool:
+    """True when the task's model is not a numba function (its rollout steps in Python around f)."""
+    return not (isinstance(task.dynamics, FunctionDynamics) and kernels.is_compiled(task.dynamics.f))
+
+
+class _Rows:
+    """B policies as one batched policy: row b of the states goes through policy b (each on its own row,
+    as its own rollout would call it)."""
+
+    def __init__(self, policies: Sequence[LinearGaussianPolicy]) -> None:
+        self.policies = policies
+
+    def __call__(self, t: int, x: np.ndarray, rng=None) -> np.ndarray:
+        return np.concatenate([policy(t, x[b:b + 1]) for b, policy in enumerate(self.policies)])
+
+
+def rollout_costs(requests: Sequence[RolloutRequest]) -> list[tuple[float | None, Exception | None]]:
+    """(cost, None) or (None, error) for rollout requests of one task: the B rollouts stepped as one batch
+    (one call of f per step on the B states), each cost as the request's measure gives it (non-finite:
+    inf); when the batch raises, each request is computed on its own."""
+    if len(requests) == 1:
+        return [_attempt(requests[0].compute)]
+    task = requests[0].task
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            x, u = rollout(task, _Rows([r.policy for r in requests]), np.tile(task.x0.mean, (len(requests), 1)))
+            costs = task.trajectory_cost(x, u).sum(axis=1)
+    except Exception:
+        return [_attempt(r.compute) for r in requests]
+    return [(float(cost) if np.isfinite(cost) else float("inf"), None) for cost in costs]

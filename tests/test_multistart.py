@@ -99,6 +99,7 @@ def test_starts_are_separate_fits_from_their_priors_and_the_best_is_kept(batched
 
 
 def test_batched_rounds_call_f_once_per_step_for_all_starts():
+    """One iteration of 4 starts on a numpy model: the E-steps' and the rollouts' calls of f are stacked."""
     calls = []
     task = numpy_pendulum(horizon=20)
     f = task.dynamics.f
@@ -113,7 +114,8 @@ def test_batched_rounds_call_f_once_per_step_for_all_starts():
     i2c.I2C(task, starts=4).fit(iterations=1, refine=0, polish=0)
     points = 2 * 3  # cubature on tau = [x; u]
     assert calls.count(4 * points) == task.horizon  # the E-step: one call per step on the 4 starts' points
-    assert points not in calls  # and none per start
+    assert calls.count(4) == task.horizon  # the rollout monitor: one call per step on the 4 starts' states
+    assert len(calls) == 2 * task.horizon  # and none per start
 
 
 def test_ties_go_to_start_0_and_explicit_priors_are_starts_1_on():
@@ -206,7 +208,8 @@ def test_covariance_control_runs_its_terminal_e_step_per_start():
     task = i2c.tasks.make("linear_covariance")
     ordinary = i2c.I2C(task).fit(iterations=5)
     result = i2c.I2C(task, starts=2).fit(iterations=5)
-    assert_same_fit(result.starts.results[0], ordinary)
+    # the affine model's rollouts of both starts are one batch: x @ F^T on 2 rows rounds differently from 1 row
+    assert_same_fit(result.starts.results[0], ordinary, rtol=ROUND_OFF)
     assert result.starts.results[1].history.terminal_kl.shape == (5,)
 
 
