@@ -1,7 +1,7 @@
 """The ``i2c-fg`` command (also ``python -m i2c_fg``).
 
     i2c-fg solve TASK [--inference NAME] [--iterations N] [--refine N] [--tol TOL] [--max-time S]
-                      [--horizon T] [--controller MODE] [--seed S] [--out DIR [--force]] [--quiet]
+                      [--horizon T] [--controller MODE] [--starts B] [--seed S] [--out DIR [--force]] [--quiet]
     i2c-fg tasks
     i2c-fg study inference [--quick] [--out DIR [--force]]
     i2c-fg --version
@@ -202,9 +202,12 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--horizon", type=int, default=None, help="time steps (default: the task's)")
     solve.add_argument("--controller", default=None, choices=sorted(CONTROLLERS),
                        help="control prior update between iterations (default: the task's)")
+    solve.add_argument("--starts", type=int, default=None, help="multi-start: B independent EM runs in lock step, "
+                       "start 0 from the task's prior, starts 1.. from seeded draws of its mean; the lowest final "
+                       "rollout cost is kept and every start's cost reported (default: one ordinary fit)")
     solve.add_argument("--seed", type=int, default=0, help="seed (>= 0) of every random draw: the task's random "
-                       "initial action mean (pendulum, cart-poles) and the Monte Carlo backend's samples; the "
-                       "linear task with a deterministic backend draws nothing (default 0)")
+                       "initial action mean (pendulum, cart-poles), the Monte Carlo backend's samples and the "
+                       "priors of --starts; the linear task with a deterministic backend draws nothing (default 0)")
     solve.add_argument("--out", default=None, help="directory for plots, arrays and summary.json "
                        "(new or empty, or replaced with --force)")
     solve.add_argument("--force", action="store_true", help="replace a non-empty --out directory as a whole")
@@ -235,7 +238,7 @@ def _check_solve_arguments(args) -> None:
         raise UsageError(f"unknown task {args.task!r}; available: {', '.join(task_registry.names())}")
     for name, value, minimum in (("--iterations", args.iterations, 1), ("--refine", args.refine, 0),
                                  ("--horizon", args.horizon, 1), ("--seed", args.seed, 0),
-                                 ("--polish", args.polish, 0)):
+                                 ("--polish", args.polish, 0), ("--starts", args.starts, 1)):
         if value is not None and value < minimum:
             raise UsageError(f"{name} must be >= {minimum}, got {value}")
     for name, value in (("--tol", args.tol), ("--max-time", args.max_time)):
@@ -243,9 +246,10 @@ def _check_solve_arguments(args) -> None:
             raise UsageError(f"{name} must be a finite number > 0, got {value}")
     if args.method != "i2c" and args.method not in BASELINES:
         raise UsageError(f"--method must be i2c or one of {', '.join(sorted(BASELINES))}, got {args.method!r}")
-    if args.method != "i2c" and (args.inference, args.controller, args.refine, args.tol, args.polish) != (None,) * 5:
-        raise UsageError(f"--inference, --controller, --refine, --polish and --tol are options of i2c, not of "
-                         f"{args.method}")
+    if args.method != "i2c" and (args.inference, args.controller, args.refine, args.tol, args.polish,
+                                 args.starts) != (None,) * 6:
+        raise UsageError(f"--inference, --controller, --refine, --polish, --tol and --starts are options of i2c, "
+                         f"not of {args.method}")
     if args.inference is not None and args.inference not in backend_names():
         raise UsageError(f"--inference must be one of {', '.join(backend_names())}, got {args.inference!r}")
 
@@ -267,7 +271,8 @@ def solve(args) -> dict:
         inference = MonteCarlo(seed=args.seed)
     elif args.inference is None:
         inference = None  # the task's recommendation, resolved by I2C
-    solver = I2C(task, inference=inference, controller=args.controller)
+    solver = I2C(task, inference=inference, controller=args.controller, starts=args.starts,
+                 seed=None if args.starts is None else args.seed)
     iterations = args.iterations if args.iterations is not None else task.settings.iterations
     refine = args.refine if args.refine is not None else task.settings.refine
     print(_plan(task, solver, iterations, refine, args.tol, args.max_time, args.polish), flush=True)
@@ -396,6 +401,9 @@ def _plan(task, solver, iterations: int, refine: int, tol: float | None, max_tim
         plan += f"; EM stops early at a relative change of the rollout cost below {tol:g}"
     if max_time is not None:
         plan += f"; time budget {max_time:g} s"
+    if solver.starts is not None:
+        plan += (f"; {len(solver.starts)} starts in lock step (seeded prior means), the lowest final rollout cost "
+                 "kept")
     return plan
 
 
@@ -463,6 +471,11 @@ def _summary(task, solver, result, x, u, args, make_args, iterations, refine, ph
         "final_state": x[-1].tolist(),
         "success": None if task.success is None else bool(task.success(x[-1])),
         "time_per_iteration_s": float(np.median(result.history.time)),
+        "starts": None if result.starts is None else {
+            "count": result.starts.count, "best": result.starts.best,
+            "rollout_costs": [None if not math.isfinite(c) else float(c) for c in result.starts.rollout_cost],
+            "failed": list(result.starts.failed),
+            "time_per_iteration_s": float(np.median(result.starts.time))},
     }
 
 
@@ -478,6 +491,11 @@ def _print_summary(summary: dict) -> None:
           f"noise-free rollout cost on {where} {summary['rollout_cost']:.6g}")
     print(f"  final state {np.array2string(np.array(summary['final_state']), precision=4)}"
           + ("" if summary["success"] is None else f"  success: {summary['success']}"))
+    starts = summary["starts"]
+    if starts is not None:
+        costs = ", ".join("failed" if c is None else f"{c:.6g}" for c in starts["rollout_costs"])
+        print(f"  {starts['count']} starts, {1e3 * starts['time_per_iteration_s']:.2f} ms per iteration of all: "
+              f"final rollout costs (model) {costs}; kept start {starts['best']}")
     if "lqr_cost" in summary:
         print(f"  exact LQR cost {summary['lqr_cost']:.6g}: relative gap {summary['relative_cost_gap_to_lqr']:.3e}, "
               f"max |K - K_lqr| {summary['max_gain_gap_to_lqr']:.3e}")

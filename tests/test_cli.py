@@ -248,6 +248,8 @@ def test_ctrl_c_during_a_study_leaves_no_partial_output(tmp_path):
     (["solve", "cartpole", "--horizon", "0"], "--horizon must be >= 1"),
     (["solve", "linear", "--seed", "-1"], "--seed must be >= 0, got -1"),
     (["solve", "pendulum", "--seed", "-1"], "--seed must be >= 0, got -1"),
+    (["solve", "pendulum", "--starts", "0"], "--starts must be >= 1, got 0"),
+    (["solve", "pendulum", "--method", "ilqr", "--starts", "2"], "--starts are options of i2c, not of ilqr"),
 ])
 def test_bad_input_exits_2_with_one_line_before_any_work(argv, message, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path / "never")]) == 2
@@ -301,6 +303,21 @@ def test_seed_reaches_the_monte_carlo_backend(tmp_path):
     assert costs[1] != costs[2]
 
 
+def test_starts_runs_a_seeded_multi_start_and_reports_every_start(tmp_path):
+    out = tmp_path / "starts"
+    proc = cli("solve", "pendulum", "--horizon", "30", "--iterations", "4", "--polish", "0", "--starts", "3",
+               "--seed", "1", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "; 3 starts in lock step (seeded prior means)" in proc.stdout.splitlines()[0]
+    assert proc.stderr.count("start 2/3  iter") == 4 and "start 2/3  final rollout" in proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    direct = i2c.I2C(i2c.tasks.make("pendulum", horizon=30, seed=1), starts=3, seed=1).fit(iterations=4, polish=0)
+    assert summary["starts"]["count"] == 3 and summary["starts"]["best"] == direct.starts.best
+    assert summary["starts"]["rollout_costs"] == direct.starts.rollout_cost.tolist()
+    assert summary["planned_expected_cost"] == direct.posterior.total_cost
+    assert f"kept start {direct.starts.best}" in proc.stdout
+
+
 # ---- what people look at ------------------------------------------------------------------------------------------
 
 def test_version_module_entry_point_and_help_texts(capsys):
@@ -351,7 +368,7 @@ def test_unknown_method_and_unknown_sweep_are_one_line_errors(tmp_path):
     one_line_error(cli("solve", "linear", "--method", "newton"), 2,
                    "--method must be i2c or one of cem, ilqr, me_ilqg, sqp, got 'newton'")
     one_line_error(cli("solve", "linear", "--method", "ilqr", "--controller", "feedback"), 2,
-                   "--inference, --controller, --refine, --polish and --tol are options of i2c, not of ilqr")
+                   "--inference, --controller, --refine, --polish, --tol and --starts are options of i2c, not of ilqr")
     one_line_error(cli("sweep", "no-such-sweep", "--out", str(tmp_path / "s")), 2, "unknown sweep 'no-such-sweep'")
 
 
