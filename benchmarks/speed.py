@@ -9,9 +9,13 @@ code's figures (the authors' public code JoeMWatson/input-inference-for-control,
 of this project: measured side by side with i2c_fg on this machine class on 2026-12-14, one BLAS
 thread, 44.7 / 254 / 186 ms per cubature iteration). Then Gauss-Hermite(4) on the double cart-pole
 (16,384 points per step) with its peak traced memory, the linear E-step per time step at dx = 4,
-du = 2, T = 1000, and the first-call compile time (empty numba cache vs. loaded from it).
+du = 2, T = 1000, the first-call compile time (empty numba cache vs. loaded from it), and multi-start:
+the median wall time of one lock-step EM iteration of all B = 1, 8, 32 starts (``I2C(task, starts=B)``)
+on the pendulum and the double cart-pole, with the built-in numba models (each start's sweep and rollout
+compiled, start by start) and with the numpy models, batched (one call of f per step on all starts'
+points) and one by one.
 
-    python benchmarks/speed.py [--iterations N] [--skip-gh]
+    python benchmarks/speed.py [--iterations N] [--skip-gh] [--multistart-iterations N] [--multistart-only]
 """
 
 from __future__ import annotations
@@ -105,6 +109,31 @@ def per_iteration(task, backend, iterations: int, compiled=None) -> float:
     return float(np.median(solver.fit(iterations=iterations, refine=0).history.time))
 
 
+def multistart_per_iteration(task, starts: int, iterations: int, batched: bool = True) -> float:
+    """Median wall time (s) of one lock-step EM iteration of all ``starts`` (E-steps, M-steps and rollouts)."""
+    report = i2c.I2C(task, starts=starts, batched=batched).fit(iterations=iterations, refine=0, polish=0).starts
+    return float(np.median(report.time[report.active == starts]))
+
+
+MULTISTART = (1, 8, 32)
+
+
+def print_multistart(iterations: int) -> None:
+    print(f"\nmulti-start, cubature: ms per EM iteration of all B starts (median of {iterations}), and its ratio "
+          "to B = 1")
+    print("| task | model | " + " | ".join(f"B = {B}" for B in MULTISTART) + " |")
+    print("|---|---|" + "---|" * len(MULTISTART))
+    for name in ("pendulum", "double_cartpole"):
+        numpy_task = make_task(name, *numpy_model(name))
+        for label, task, batched in (("built-in numba", i2c.tasks.make(name), True),
+                                     ("numpy, batched", numpy_task, True),
+                                     ("numpy, one by one", numpy_task, False)):
+            multistart_per_iteration(task, 2, 1, batched)  # warm-up
+            ms = [1e3 * multistart_per_iteration(task, B, iterations, batched) for B in MULTISTART]
+            cells = " | ".join(f"{m:.1f} ({m / ms[0]:.1f}x)" for m in ms)
+            print(f"| {name} | {label} | {cells} |", flush=True)
+
+
 def dynamics_floor(task, points: int, f, repeats: int = 5) -> float:
     """Seconds for T calls of f on ``points`` points (the backend's points of one step)."""
     rng = np.random.default_rng(0)
@@ -134,7 +163,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--iterations", type=int, default=20)
     parser.add_argument("--skip-gh", action="store_true")
+    parser.add_argument("--multistart-iterations", type=int, default=5)
+    parser.add_argument("--multistart-only", action="store_true")
     args = parser.parse_args()
+    if args.multistart_only:
+        print_multistart(args.multistart_iterations)
+        return
     start = time.perf_counter()
     warm = compiled_model("double_cartpole")
     per_iteration(make_task("double_cartpole", *warm), "cubature", 1, warm)
@@ -174,6 +208,7 @@ def main() -> None:
         print(f"\nGauss-Hermite(4), double cart-pole (16,384 points), compiled model: {gh:.3f} s per iteration "
               f"(under tracemalloc), peak traced memory {peak / 2**30:.3f} GB; numpy dynamics floor {floor:.2f} s")
     print(f"\nlinear E-step, dx = 4, du = 2, T = 1000: {1e6 * linear_per_step():.2f} us per time step")
+    print_multistart(args.multistart_iterations)
 
 
 if __name__ == "__main__":

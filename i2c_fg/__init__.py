@@ -24,6 +24,7 @@ from .graph import ControlGraph, Linearization
 from .inference import Cubature, GaussHermite, Linearize, MonteCarlo, Unscented
 from .lqr import LQRSolution, solve_lqr, task_lqr
 from .mpc import MPC
+from .multistart import Starts
 from .policy import ExpertPolicy, LinearGaussianPolicy
 from .problem import FunctionDynamics, LinearDynamics, MeasurementModel, QuadraticCost, Settings, Task
 
@@ -36,5 +37,5 @@ __all__ = [
     "Evaluation", "ExpertPolicy", "FixedAlpha", "FunctionDynamics", "GaussHermite", "Gaussian", "History", "I2C",
     "I2CResult", "inference", "LinearDynamics", "LinearGaussianPolicy", "Linearization", "Linearize", "LQRSolution",
     "MonteCarlo", "NotPositiveDefinite", "NumericalError", "Posterior", "QuadraticCost", "RatioLimitedAlpha",
-    "solve_lqr", "Task", "task_lqr", "tasks", "Unscented",
+    "solve_lqr", "Starts", "Task", "task_lqr", "tasks", "Unscented",
 ]

@@ -83,7 +83,8 @@ class Starts(NamedTuple):
     returned result; results: each start's I2CResult (None when it failed: see errors); errors: the
     NumericalError of each failed start (None otherwise; its ``result`` holds the start's best iterate);
     time [R] and active [R]: the wall time (s) of each lock-step iteration (an E-step, M-step and rollout
-    of every start still running) and how many starts it served.
+    of every start still running) and how many starts it served. (Each start's own ``history.time``
+    spans its iteration in lock step, the other starts' work in that round included.)
     """
 
     priors: tuple[LinearGaussianPolicy, ...]
@@ -157,11 +158,12 @@ def _generator(seed) -> np.random.Generator:
 
 # --- driving the fit coroutines ---------------------------------------------------------------------
 
-Run = Generator[EStepRequest, Any, Any]
+#: A fit coroutine (``I2C._phases``): yields requests, is sent their answers, returns an I2CResult or None.
+Run = Generator[EStepRequest | RolloutRequest, Any, Any]
 
 
 def drive(run: Run):
-    """Run one fit coroutine to its end, computing each E-step it requests on its own (an E-step's error is
+    """Run one fit coroutine to its end, computing each E-step and rollout it requests on its own (an error is
     thrown into the coroutine, which locates it); returns the coroutine's result."""
     try:
         request = next(run)
@@ -183,14 +185,14 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
     """Run the starts' fit coroutines in lock step (module docstring) and return the best start's result
     with the report of every start as its ``starts`` (None when no start ran an iteration, as ``fit``).
 
-    batched: answer a round's Python-stepped forward sweeps together (:func:`answer_round`). progress:
+    batched: answer a round's Python-stepped sweeps and rollouts together (:func:`answer_round`). progress:
     print a line per failed start and one per start at the end (the runs tag their own iteration lines).
     Raises NumericalError when every start fails (start 0's error, its result carrying the report).
     """
     B = len(runs)
     results: list = [None] * B
     errors: list[NumericalError | None] = [None] * B
-    pending: dict[int, EStepRequest] = {}
+    pending: dict[int, EStepRequest | RolloutRequest] = {}
 
     def advance(b: int, answer=None, error: Exception | None = None, first: bool = False) -> None:
         run = runs[b]
