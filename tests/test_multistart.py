@@ -78,19 +78,21 @@ def test_one_start_is_the_ordinary_fit_bit_for_bit(make, batched):
     assert single.starts.rollout_cost[0] == ordinary.history.rollout_cost[-1]
 
 
-@pytest.mark.parametrize("batched", [True, False], ids=["batched", "one-by-one"])
-def test_starts_are_separate_fits_from_their_priors_and_the_best_is_kept(batched):
-    """Each start equals the ordinary fit from its prior (one by one: bit for bit; batched, where the starts'
-    calls of f and h are stacked: to round-off); the returned result is the start with the lowest final
-    rollout cost."""
-    task = numpy_pendulum()
+@pytest.mark.parametrize("make, batched, rtol", [
+    (numpy_pendulum, True, ROUND_OFF), (numpy_pendulum, False, 0.0), (pendulum.make, True, 0.0)],
+    ids=["numpy-model-batched", "numpy-model-one-by-one", "compiled-sweep"])
+def test_starts_are_separate_fits_from_their_priors_and_the_best_is_kept(make, batched, rtol):
+    """Each start equals the ordinary fit from its prior: to round-off where the starts' calls of f and h are
+    stacked (a numpy model, batched), bit for bit where each start runs on its own (one by one, or a
+    compiled model); the returned result is the start with the lowest final rollout cost."""
+    task = make(horizon=60)
     result = i2c.I2C(task, starts=3, seed=4, batched=batched).fit(**FIT)
     starts = result.starts
     assert starts.count == 3 and starts.failed == ()
     np.testing.assert_array_equal(starts.priors[0].k, i2c.I2C(task).prior.k)  # start 0: the task's prior
     for b, prior in enumerate(starts.priors):
         alone = i2c.I2C(task, control_prior=prior).fit(**FIT)
-        assert_same_fit(starts.results[b], alone, rtol=ROUND_OFF if batched else 0.0)
+        assert_same_fit(starts.results[b], alone, rtol=rtol)
         assert starts.rollout_cost[b] == starts.results[b].history.rollout_cost[-1]
     assert len(set(starts.rollout_cost)) == 3  # the starts went different ways
     assert starts.best == int(np.argmin(starts.rollout_cost))
