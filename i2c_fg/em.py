@@ -413,7 +413,8 @@ PLAN_ROLLOUT_FACTOR = 10.0
 
 
 class _Run:
-    """The mutable state of one ``fit``: records, the current and best results, progress and timing."""
+    """The mutable state of one ``fit``: records, the current and best results, progress and timing (``started``:
+    the clock of ``max_time``, shared by the starts of a multi-start; ``tag`` prefixes the progress lines)."""
 
     def __init__(self, solver: I2C, progress: bool, callback, max_time: float | None, total: int,
                  started: float | None = None, tag: str = "") -> None:
@@ -493,10 +494,10 @@ class _Run:
             self.best = self.result
         if self.progress:
             extra = f"  beta {beta:8.4g}  KL(x_T) {kl:10.4g}" if self.covariance else ""
-            tag = "" if phase == "em" else f" {phase}"
+            phase_tag = "" if phase == "em" else f" {phase}"
             print(f"{self.tag}iter {i:4d}/{self.total}  cost {posterior.total_cost:12.6g}  rollout {achieved:12.6g}  "
                   f"alpha {alpha:10.4g}  log p(z*) {posterior.log_likelihood:12.6g}{extra}  "
-                  f"{1e3 * elapsed:8.2f} ms{tag}", file=sys.stderr)
+                  f"{1e3 * elapsed:8.2f} ms{phase_tag}", file=sys.stderr)
         if self.callback is not None:
             self.callback(i, posterior, alpha)
 
