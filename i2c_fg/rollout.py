@@ -204,7 +204,7 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
     limits = task.action_limits
     low, high = (np.full(du, -np.inf), np.full(du, np.inf)) if limits is None else limits
     f, cost = getattr(task.dynamics, "f", None), task.cost
-    if kernels.is_compiled(f) and all(fn is None or kernels.is_compiled(fn) for fn in (cost.h, cost.terminal_h)):
+    if is_compiled(task):
         Z, W = cost.targets(T)
         z_T, W_T = ((cost.terminal_target, cost.terminal_weight) if cost.has_terminal
                     else (np.zeros(0), np.zeros((0, 0))))
@@ -220,3 +220,10 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
 
     x, u = rollout(task, controller, np.repeat(task.x0.mean[None], alphas.size, axis=0))
     return x, u, task.trajectory_cost(x, u).sum(axis=-1)
+
+
+def is_compiled(task) -> bool:
+    """True when the task's dynamics and cost features are numba functions (the built-in tasks): its
+    rollouts run compiled."""
+    f, cost = getattr(task.dynamics, "f", None), task.cost
+    return kernels.is_compiled(f) and all(fn is None or kernels.is_compiled(fn) for fn in (cost.h, cost.terminal_h))

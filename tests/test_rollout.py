@@ -147,7 +147,7 @@ def test_compiled_affine_rollouts_equal_the_python_rollout(name):
     for clip in (False, True):
         x, u, costs = affine_rollouts(task, ubar, K, k, xbar, alphas, clip=clip)
 
-        def controller(t, states):
+        def controller(t, states, clip=clip):
             a = ubar[t] + alphas[:, None] * k[t] + (states - xbar[t]) @ K[t].T
             return np.clip(a, low, high) if clip else a
 
