@@ -26,6 +26,19 @@ Cov(x, u) = 0, consistent and PSD), frozen from then on. Every step t:
 4. shift: drop cell 0, keep the others' priors, append the task's control prior at step t+H (clamped to T-1),
    rebuild the targets for the window at t+1 (the terminal factor moves to the new last state).
 
+The prior's covariance (``prior_covariance``). "posterior" (the paper's, the quadcopter's default): the prior
+update keeps the posterior's covariance, as EM does. A cell is swept once per control step while it travels
+through the window, so by the time it is applied it has been through up to W + H sweeps, and posterior policy
+iteration with a shrinking prior covariance is a proximal step of shrinking size: each sweep moves the plan by
+a factor ~1/n of a Newton step (converge.py: the gap falls like 1 / iteration). On a 10-step window this is
+harmless; on the cart-pole's long window the plan freezes far from its window's optimum (measured, the
+swing-up window H = 400 from hanging after the warm start: 114,216 against 76,457 for box-DDP on the same
+window; W = 30: 118,921) and the episode on the PyBullet plant does not swing up (114,608). "task": the prior
+update keeps the posterior's controller K_t x + k_t but the covariance is the task's control prior Sigma_u at
+the cell's time: a fixed step size (at a fixed point the gains are still the local Riccati gains,
+K = -Q_uu^-1 Q_ux, whatever Sigma_u), and the plan follows its window's optimum (same windows: 82,395 and
+81,437; closed loop 76,784).
+
 iLQR-MPC (the baseline, same window, filter and evaluation): box-DDP (:func:`i2c_fg.baselines.ilqr`) on the
 window task from x_0 = m_t with the weights scaled by ``ilqr_cost_scale`` (the original's / 1e3), W iterations
 at the start and n per step, warm-started from the previous window's controller shifted like i2c's prior and
@@ -71,7 +84,7 @@ from .plant import make_plant
 from .plotting import gif
 from .policy import LinearGaussianPolicy
 from .problem import QuadraticCost, Task
-from .tasks import quadcopter
+from .tasks import cartpole, quadcopter
 
 Array = np.ndarray
 
@@ -81,15 +94,26 @@ OBSERVATIONS = ("partial", "full")
 APPLIED = ("conditional", "smoothed")
 PLANTS = ("model", "pybullet")
 CALIBRATIONS = ("closed_form", "none")
+PRIOR_COVARIANCES = ("posterior", "task")
 
-#: Window H, sweeps per step n, warm-start iterations W and the alpha calibration by task name (the research
-#: code's configuration; the
-#: cart-pole's: ours). The quadcopter keeps its alpha = 1: the closed-form calibration (measured: 0.0066 under the
-#: simulated prior, 0.085 after the warm start) is dominated by the first window's unavoidable tracking error and
-#: leaves the plan at the tight hover prior (Sigma_u = 0.01 I): the episode costs 39,000 and never flips.
-DEFAULTS: Mapping[str, Mapping[str, int]] = {
-    "quadcopter": {**quadcopter.MPC, "calibration": "none"},
-    "cartpole": {"window": 100, "sweeps": 1, "warm_start": 100},
+#: Window H, sweeps per step n, warm-start iterations W, the alpha calibration and the prior covariance by task
+#: name (the quadcopter: the research code's configuration; the cart-pole: ours). The quadcopter keeps its
+#: alpha = 1: the closed-form calibration (measured: 0.0066 under the simulated prior, 0.085 after the warm start)
+#: is dominated by the first window's unavoidable tracking error and leaves the plan at the tight hover prior
+#: (Sigma_u = 0.01 I): the episode costs 39,000 and never flips.
+#: The cart-pole's window must hold the swing-up: the whole-task plan pumps at the force limit until step 211 and
+#: is within 8 degrees of upright from step 319 (1.28 s). Shorter windows plan for a window, not for the task: the
+#: optimum of the window from hanging (box-DDP) ends at cos theta = 0.25 for H = 250, 0.65 for H = 300, 0.94 for
+#: H = 400; with H = 100 and the "posterior" covariance the plan stays at the symmetric stationary point u = 0 below
+#: the pivot for the whole episode; near upright the window's own optimum lets the pole fall for H <= 100 (0.2 rad:
+#: first action 0.47 N for H = 50, 1.49 N for H = 100, 4.2 N for H = 200), because the angle cost
+#: sin^2 + 100 (1 - cos)^2 ~ theta^2 is as cheap as the force's u^2 and the terminal factor carries one step's
+#: weight. Measured on the PyBullet plant with the push (seed 0,
+#: "task" covariance): H = 200 117,364 (falls), 250 77,360, 300 80,255, 400 76,784 (76,856 and 76,790 with
+#: W = 50 and 200; H = 250 with W = 200: 118,973, H = 500: 102,148).
+DEFAULTS: Mapping[str, Mapping[str, int | str]] = {
+    "quadcopter": {**quadcopter.MPC, "calibration": "none", "prior_covariance": "posterior"},
+    "cartpole": {"window": 400, "sweeps": 1, "warm_start": 100, "prior_covariance": "task"},
 }
 #: The quadcopter's iLQR weights were the task's / 1e3 (the research code's iLQR-MPC).
 ILQR_COST_SCALE = 1e-3
@@ -139,8 +163,9 @@ class Episode(NamedTuple):
 
 def _scores(task: Task) -> tuple[Callable[[Array, Array], float], Callable[[Array], bool | None], bool]:
     """The task's episode score, success criterion and whether the score is defined for a partial episode: the
-    quadcopter's own (evaluation_cost over the steps run, episode_success), otherwise the total trajectory cost
-    and ``task.success`` at the final state (whole episodes only)."""
+    quadcopter's own (evaluation_cost over the steps run, episode_success); otherwise the total trajectory cost
+    (whole episodes only) with the cart-pole's :func:`~i2c_fg.tasks.cartpole.episode_success` (upright over the
+    last 100 states) or ``task.success`` at the final state."""
     if isinstance(task.params, quadcopter.QuadcopterParams):
         return quadcopter.evaluation_cost, quadcopter.episode_success, True
 
@@ -148,6 +173,8 @@ def _scores(task: Task) -> tuple[Callable[[Array, Array], float], Callable[[Arra
         return float(task.trajectory_cost(x, u).sum())
 
     def success(x: Array) -> bool | None:
+        if task.name == "cartpole":
+            return cartpole.episode_success(x)
         return None if task.success is None else bool(task.success(x[-1]))
 
     return cost, success, False
@@ -172,8 +199,10 @@ class MPC:
     per control step; warm_start: W >= 0 iterations at the start; observation: "partial" (filter over
     ``sensor``, default ``task.measurement``) or "full" (the belief is N(x_t, state_cov), state_cov default
     ``task.x0.cov``); applied: "conditional" (K_0 m + k_0) or "smoothed" (mu_u,0); stochastic: plan with
-    Sigma_eta; filter_backend: the filter's moment matching (default: ``inference``); ilqr_cost_scale: the
-    factor on iLQR's weights; ilqr_options: more keyword arguments of :func:`i2c_fg.baselines.ilqr`.
+    Sigma_eta; filter_backend: the filter's moment matching (default: ``inference``); prior_covariance:
+    "posterior" or "task", the covariance the prior update keeps (module docstring; default from
+    :data:`DEFAULTS`, else "posterior"); ilqr_cost_scale: the factor on iLQR's weights; ilqr_options: more
+    keyword arguments of :func:`i2c_fg.baselines.ilqr`.
 
     Construction validates everything (ValueError) before any work; the object holds configuration only,
     the state between steps is a :class:`Window`.
@@ -195,6 +224,7 @@ class MPC:
     calibration: str | None = None
     stochastic: bool = True
     filter_backend: str | object | None = None
+    prior_covariance: str | None = None
     ilqr_cost_scale: float = ILQR_COST_SCALE
     ilqr_options: Mapping | None = None
 
@@ -210,6 +240,9 @@ class MPC:
         object.__setattr__(self, "calibration", _choice(
             "calibration", defaults.get("calibration", "closed_form") if self.calibration is None else self.calibration,
             CALIBRATIONS))
+        object.__setattr__(self, "prior_covariance", _choice(
+            "prior_covariance", defaults.get("prior_covariance", "posterior") if self.prior_covariance is None
+            else self.prior_covariance, PRIOR_COVARIANCES))
         settings = task.settings
         for name, minimum in (("window", 1), ("sweeps", 1), ("warm_start", 0)):
             value = getattr(self, name)
@@ -311,12 +344,18 @@ class MPC:
                                                               self.inference))
 
     def _sweeps(self, window: Window, belief: Gaussian, count: int) -> tuple[Window, Posterior]:
-        """``count`` E-steps at the window's alpha, each followed by the prior update."""
+        """``count`` E-steps at the window's alpha, each followed by the prior update (with the task's control
+        prior covariance when ``prior_covariance`` is "task")."""
         graph = self.graph(window, belief)
         prior, update = window.prior, PRIOR_UPDATES[self.controller]
+        cov = None
+        if self.prior_covariance == "task":
+            cov = self.control_prior.cov[np.minimum(window.start + np.arange(self.window), self.task.horizon - 1)]
         for _ in range(count):
             posterior, _ = estep(graph.with_prior(prior, window.alpha), self.inference)
             prior = update(posterior, prior)
+            if cov is not None:
+                prior = LinearGaussianPolicy(prior.K, prior.k, cov)
         return window._replace(prior=prior), posterior
 
     def _ilqr(self, window: Window, belief: Gaussian, iterations: int):

@@ -10,7 +10,8 @@ import i2c_fg as i2c
 from i2c_fg.em import closed_form_alpha
 from i2c_fg.estep import prior_marginals
 from i2c_fg.graph import ControlGraph
-from i2c_fg.mpc import MPC
+from i2c_fg.baselines import ilqr
+from i2c_fg.mpc import DISTURBANCES, MPC
 from i2c_fg.tasks import quadcopter
 
 #: Equal computations in a different order (the MPC's window graph against I2C's task graph).
@@ -140,6 +141,40 @@ def test_low_noise_i2c_feedback_completes_the_flip_on_five_of_five_seeds():
     assert max(e.cost for e in episodes) < 30.0
 
 
+def test_cartpole_swing_up_window_follows_its_optimum_with_the_task_prior_covariance():
+    # the cart-pole's defaults: a window that holds the swing-up (400 steps) and the task's Sigma_u kept by the
+    # prior update. With the posterior's covariance the warm-started plan froze at 118,921 (1.56 x the window's
+    # optimum, W = 30) and the PyBullet episode never swung up; with window 100 the plan stayed at u = 0.
+    task = i2c.tasks.make("cartpole")
+    mpc = MPC(task, observation="full", warm_start=30)
+    assert (mpc.window, mpc.sweeps, mpc.prior_covariance) == (400, 1, "task")
+    window = mpc.start(task.x0)
+    plan = mpc.plan(window, task.x0)
+    window_task = mpc.window_task(0, task.x0)
+    actions = mpc.rollout_actions(plan.posterior.policy(), task.x0.mean)
+    x = [task.x0.mean[None]]
+    for u in actions:
+        x.append(window_task.transition(x[-1], u[None]))
+    planned = window_task.trajectory_cost(np.concatenate(x), actions).sum()
+    optimum = ilqr(window_task, iterations=300, initial_actions=actions).cost  # box-DDP from the plan
+    # measured 81,437 against 76,457 (1.065)
+    assert planned < 1.10 * optimum, (planned, optimum)
+    np.testing.assert_array_equal(plan.window.prior.cov, mpc.control_prior.cov[:400])
+
+
+def test_cartpole_mpc_swings_up_and_catches_the_push():
+    # the example of ``i2c-fg mpc cartpole`` on the model plant (the PyBullet plant's episode costs the same to 12
+    # digits): process noise, a 0.5 rad/s push after step 300, success = upright over the last 100 states.
+    # Measured 76,784 (the whole-task plan's noise-free rollout: 76,617); with the former defaults (window 100,
+    # the posterior's covariance) 198,578: it never left the bottom.
+    task = i2c.tasks.make("cartpole")
+    episode = MPC(task, observation="full").run(seed=0, disturbance=DISTURBANCES["cartpole"])
+    assert episode.success, episode.cost
+    assert episode.states[301, 3] - episode.states[300, 3] > 0.4  # the push arrived while the pole was up
+    assert np.cos(episode.states[300, 1]) > 0.9
+    assert episode.cost < 80_000.0
+
+
 def test_bad_input_is_refused_before_any_work():
     task = quadcopter.make(noise="low")
     calls = []
@@ -164,6 +199,8 @@ def test_bad_input_is_refused_before_any_work():
         MPC(task, sweeps=0)
     with pytest.raises(ValueError, match="method must be one of i2c, ilqr"):
         MPC(task, method="cem")
+    with pytest.raises(ValueError, match="prior_covariance must be one of posterior, task"):
+        MPC(task, prior_covariance="fixed")
     with pytest.raises(ValueError, match="no measurement model"):
         MPC(i2c.tasks.make("cartpole"), window=10, sweeps=1, warm_start=1)
 

@@ -26,6 +26,12 @@ known 76,617.14 for the seeds 0 to 3 in 0.9 - 1.3 s (``benchmarks/time_to_soluti
 79,362 after 100 iterations against 84,357 with the original Sigma_u = 1 (the prior's variance
 is posterior policy iteration's step size).
 
+MPC (``i2c-fg mpc cartpole``, :mod:`i2c_fg.mpc`): fully observed receding-horizon i2c on the PyBullet plant
+with the process noise above and a push of +0.5 rad/s on thetadot after step 300 (1.2 s). An episode is scored by
+the task's total cost of the states and actions it ran, and succeeds (:func:`episode_success`) when the pole is
+within 8.1 degrees of upright (cos theta > 0.99, any multiple of 2 pi) at every one of the last 100 states
+(t = 401..500, the last 0.4 s): it has swung up, caught the push and stays up.
+
 Example::
 
     import i2c_fg as i2c
@@ -40,6 +46,10 @@ import numpy as np
 
 from ._chain_task import chain_task
 from .poles import PoleChainParams, chain_features, chain_terminal_features
+
+#: An MPC episode succeeds when cos theta > UPRIGHT_COS at each of the last SETTLE_STEPS states.
+UPRIGHT_COS = 0.99
+SETTLE_STEPS = 100
 
 PARAMS = PoleChainParams(cart_mass=0.37, pole_masses=(0.127,), pole_lengths=(2 * 0.3365,), gravity=9.81,
                          gear=1.0, force_limit=5.0, dt=0.004, substeps=1)
@@ -64,3 +74,12 @@ def make(horizon: int = 500, params: PoleChainParams = PARAMS, seed: int = 0, in
         settings={"inference": "cubature", "alpha": 1.0 / 80.0, "alpha_update": "closed_form",
                   "controller": "expert", "sigma_u": 3.0, "iterations": 20, "refine": 10, "polish": 100},
         seed=seed)
+
+
+def episode_success(states: np.ndarray) -> bool:
+    """MPC episode success: cos theta > UPRIGHT_COS at each of the last SETTLE_STEPS states of ``states`` [T+1, 4]
+    (at every state of a shorter episode)."""
+    states = np.asarray(states, dtype=np.float64)
+    if states.ndim != 2 or states.shape[1] != 4:
+        raise ValueError(f"states must have shape [T+1, 4], got {list(states.shape)}")
+    return bool(np.all(np.cos(states[-SETTLE_STEPS:, 1]) > UPRIGHT_COS))
