@@ -656,9 +656,11 @@ def main(argv: list[str]) -> int:
         "task": args.task, "method": args.method, "controller": args.controller, "plant": args.plant,
         "noise": args.noise if args.task == "quadcopter" else None, "seeds": args.seeds,
         "window": mpc.window, "sweeps": mpc.sweeps, "warm_start": mpc.warm_start,
+        "prior_covariance": mpc.prior_covariance if args.method == "i2c" else None,
         "costs": costs, "success": [e.success for e in episodes], "percentiles": percentiles(costs),
         "alpha": [e.alpha for e in episodes],
         "time_per_control_step": float(np.median(np.concatenate([e.step_time for e in episodes]))),
+        "time_per_control_step_by_seed": [float(np.median(e.step_time)) for e in episodes],
         "time_warm_start": float(np.median([e.warm_start_time for e in episodes])),
     }
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -1,5 +1,6 @@
 """Receding-horizon i2c: window bookkeeping against the quadcopter's own window rule and a fresh plan, the first
-action against a whole-task plan by the EM solver, the original code's quirks, the flip, and bad input."""
+action against a whole-task plan by the EM solver, the original code's quirks, the flip, the cart-pole example (its
+window's plan against box-DDP's optimum, the swing-up through the push), and bad input."""
 
 from __future__ import annotations
 
@@ -7,10 +8,10 @@ import numpy as np
 import pytest
 
 import i2c_fg as i2c
+from i2c_fg.baselines import ilqr
 from i2c_fg.em import closed_form_alpha
 from i2c_fg.estep import prior_marginals
 from i2c_fg.graph import ControlGraph
-from i2c_fg.baselines import ilqr
 from i2c_fg.mpc import DISTURBANCES, MPC
 from i2c_fg.tasks import quadcopter
 
