@@ -28,7 +28,7 @@ Cov(x, u) = 0, consistent and PSD), frozen from then on. Every step t:
 
 The prior's covariance (``prior_covariance``). "posterior" (the paper's, the quadcopter's default): the prior
 update keeps the posterior's covariance, as EM does. A cell is swept once per control step while it travels
-through the window, so by the time it is applied it has been through up to W + H sweeps, and posterior policy
+through the window, so by the time it is applied it has been through up to W + n H sweeps, and posterior policy
 iteration with a shrinking prior covariance is a proximal step of shrinking size: each sweep moves the plan by
 a factor ~1/n of a Newton step (converge.py: the gap falls like 1 / iteration). On a 10-step window this is
 harmless; on the cart-pole's long window the plan freezes far from its window's optimum (measured, the
@@ -108,9 +108,10 @@ PRIOR_COVARIANCES = ("posterior", "task")
 #: the pivot for the whole episode; near upright the window's own optimum lets the pole fall for H <= 100 (0.2 rad:
 #: first action 0.47 N for H = 50, 1.49 N for H = 100, 4.2 N for H = 200), because the angle cost
 #: sin^2 + 100 (1 - cos)^2 ~ theta^2 is as cheap as the force's u^2 and the terminal factor carries one step's
-#: weight. Measured on the PyBullet plant with the push (seed 0,
-#: "task" covariance): H = 200 117,364 (falls), 250 77,360, 300 80,255, 400 76,784 (76,856 and 76,790 with
-#: W = 50 and 200; H = 250 with W = 200: 118,973, H = 500: 102,148).
+#: weight. Measured on the PyBullet plant with the push (seed 0, "task" covariance): H = 200 117,364 (falls),
+#: 250 77,360, 300 80,255, 400 76,784 (76,856 and 76,790 with W = 50 and 200; H = 250 with W = 200: 118,973,
+#: H = 500: 102,148). The quadcopter keeps the paper's "posterior" covariance (its recorded table); with "task"
+#: it measured 19.4 - 19.7 on seeds 0 - 4 at either sensor noise, against 24.2 - 24.7.
 DEFAULTS: Mapping[str, Mapping[str, int | str]] = {
     "quadcopter": {**quadcopter.MPC, "calibration": "none", "prior_covariance": "posterior"},
     "cartpole": {"window": 400, "sweeps": 1, "warm_start": 100, "prior_covariance": "task"},
