@@ -26,8 +26,8 @@ Cov(x, u) = 0, consistent and PSD), frozen from then on. Every step t:
 4. shift: drop cell 0, keep the others' priors, append the task's control prior at step t+H (clamped to T-1),
    rebuild the targets for the window at t+1 (the terminal factor moves to the new last state).
 
-The prior's covariance (``prior_covariance``). "posterior" (the paper's, the quadcopter's default): the prior
-update keeps the posterior's covariance, as EM does. A cell is swept once per control step while it travels
+The prior's covariance (``prior_covariance``). "posterior" (the paper's): the prior update keeps the
+posterior's covariance, as EM does. A cell is swept once per control step while it travels
 through the window, so by the time it is applied it has been through up to W + n H sweeps, and posterior policy
 iteration with a shrinking prior covariance is a proximal step of shrinking size: each sweep moves the plan by
 a factor ~1/n of a Newton step (converge.py: the gap falls like 1 / iteration). On a 10-step window this is
@@ -37,7 +37,9 @@ window; W = 30: 118,921) and the episode on the PyBullet plant does not swing up
 update keeps the posterior's controller K_t x + k_t but the covariance is the task's control prior Sigma_u at
 the cell's time: a fixed step size (at a fixed point the gains are still the local Riccati gains,
 K = -Q_uu^-1 Q_ux, whatever Sigma_u), and the plan follows its window's optimum (same windows: 82,395 and
-81,437; closed loop 76,784).
+81,437; closed loop 76,784). "task" is the default for both tasks: on the quadcopter it measured lower on
+every cell of the table (seeds 0 - 3: FB 19.4 - 19.7 against 24.3 - 24.7 at both sensor noises, FF 22.0 -
+26.4 against 34.8 - 47.9, and FF completes the flip; ``benchmarks/results/mpc`` has the 50-seed table).
 
 iLQR-MPC (the baseline, same window, filter and evaluation): box-DDP (:func:`i2c_fg.baselines.ilqr`) on the
 window task from x_0 = m_t with the weights scaled by ``ilqr_cost_scale`` (the original's / 1e3), W iterations
@@ -110,10 +112,9 @@ PRIOR_COVARIANCES = ("posterior", "task")
 #: sin^2 + 100 (1 - cos)^2 ~ theta^2 is as cheap as the force's u^2 and the terminal factor carries one step's
 #: weight. Measured on the PyBullet plant with the push (seed 0, "task" covariance): H = 200 117,364 (falls),
 #: 250 77,360, 300 80,255, 400 76,784 (76,856 and 76,790 with W = 50 and 200; H = 250 with W = 200: 118,973,
-#: H = 500: 102,148). The quadcopter keeps the paper's "posterior" covariance (its recorded table); with "task"
-#: it measured 19.4 - 19.7 on seeds 0 - 4 at either sensor noise, against 24.2 - 24.7.
+#: H = 500: 102,148). Both tasks plan with the "task" covariance (the module docstring).
 DEFAULTS: Mapping[str, Mapping[str, int | str]] = {
-    "quadcopter": {**quadcopter.MPC, "calibration": "none", "prior_covariance": "posterior"},
+    "quadcopter": {**quadcopter.MPC, "calibration": "none", "prior_covariance": "task"},
     "cartpole": {"window": 400, "sweeps": 1, "warm_start": 100, "prior_covariance": "task"},
 }
 #: The quadcopter's iLQR weights were the task's / 1e3 (the research code's iLQR-MPC).

@@ -85,8 +85,9 @@ def test_windows_past_the_task_end_clamp_to_its_last_targets(shifted):
 def test_window_equal_to_the_task_gives_the_first_action_of_the_whole_plan(controller):
     task = quadcopter.make(horizon=10)
     W, n = 4, 2
+    # the posterior covariance: EM's own prior update ("task", the default, resets it to Sigma_u on purpose)
     mpc = MPC(task, controller=controller, window=10, sweeps=n, warm_start=W, observation="full",
-              calibration="closed_form")
+              calibration="closed_form", prior_covariance="posterior")
     action = mpc.plan(mpc.start(task.x0), task.x0).action
     # the same schedule by the EM solver on the whole task: calibrate, W iterations, recalibrate, n iterations
     first = i2c.I2C(task, alpha_update=i2c.CalibratedAlpha(), controller=controller).fit(iterations=W, refine=0)
