@@ -949,13 +949,25 @@ def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c):
         else:
             Z = h(np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
         Y = mmt(Z, E[s])
-        mu_y, S_y, _, finite = weighted_moments(X, Y, mean[s], w_m, w_c)
-        if not finite:
+        n, r = Y.shape
+        mu_y = np.zeros(r)
+        total = 0.0
+        for i in range(n):
+            for a in range(r):
+                mu_y[a] += w_m[i] * Y[i, a]
+                total += Y[i, a]
+        if not math.isfinite(total):
             return out, -(s + 1)
-        c = 0.0
-        for a in range(mu_y.shape[0]):
+        c = 0.0  # |y* - mu|^2 + tr S, tr S = sum_i w_c,i |y_i - mu|^2 (no S, no cross-covariance)
+        for a in range(r):
             e = target[s, a] - mu_y[a]
-            c += e * e + S_y[a, a]
+            c += e * e
+        for i in range(n):
+            q = 0.0
+            for a in range(r):
+                e = Y[i, a] - mu_y[a]
+                q += e * e
+            c += w_c[i] * q
         out[s] = c
     return out, 0
 
