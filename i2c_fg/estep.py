@@ -182,9 +182,11 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
     """The forward sweep (module docstring). ``condition=False`` skips the measurements, giving the
     prior (simulated) beliefs of the control prior.
 
-    Graphs of the standard shape (initial, control, stage and terminal cost, dynamics) whose nonlinear
-    families carry compiled model functions (``compiled``), or are affine, sweep in one compiled call
-    (:func:`i2c_fg.kernels.forward_sweep`); every other graph steps in Python around the user's batched
+    Graphs of the standard shape (initial, control, stage and terminal cost, dynamics) with a point-set
+    backend sweep in one compiled call (:func:`i2c_fg.kernels.forward_sweep`): numba model functions
+    (``compiled``) are called directly, a user's numpy ones (``model``) through
+    :func:`i2c_fg.kernels.python_functions`; when one of those fails the Python-stepped sweep runs instead
+    and raises its located error. Every other graph steps in Python around the user's batched
     functions, one call per factor and step, with the same compiled kernels for the algebra
     (:func:`forward_batch` sweeps several such graphs side by side).
 
@@ -194,7 +196,7 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
     with np.errstate(over="ignore", invalid="ignore"):
         plan = _compiled_plan(graph, backend)
         if plan is not None:
-            return _compiled_forward(graph, plan, condition)
+            return _compiled_forward(graph, plan, condition, backend)
         return _evaluate(_forward_steps(graph, backend, condition))
 
 
@@ -408,6 +410,7 @@ class _Plan(NamedTuple):
     h_T: object
     rule_tau: tuple
     rule_x: tuple
+    python: tuple | None = None  # (f, h, h_T) as (function, output width) or None: Python models called back
 
 
 def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
@@ -425,20 +428,23 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
             if index[where] is not None or not f.is_cost:
                 return None
             index[where] = i
-    funcs = {}
+    funcs, python = {}, {}
     for where in ("dynamics", "stage", "terminal"):
         i = index[where]
         family = None if i is None else graph.factors[i]
+        funcs[where] = python[where] = None
         if family is None or family.affine is not None:
-            funcs[where] = None
             continue
-        compiled = family.compiled
-        if compiled is None:
+        if family.compiled is not None:
+            funcs[where] = family.compiled
+        elif family.model is not None:  # a Python function: the compiled sweep calls it back
+            width = graph.dim_x if where == "dynamics" else family.measurement.E.shape[-1]
+            python[where] = (family.model, width)
+        else:
             return None
-        funcs[where] = compiled
     if _control_arrays(graph.factors[index["control"]]) is None:
         return None
-    if any(f is not None for f in funcs.values()):
+    if any(f is not None for f in (*funcs.values(), *python.values())):
         rule_tau = None if backend is None else backend.rule(graph.dim_x + graph.dim_u)
         rule_x = None if backend is None else backend.rule(graph.dim_x)
         if rule_tau is None or rule_x is None:
@@ -446,17 +452,19 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
     else:  # an affine graph: the rules are not used
         rule_tau = (np.zeros((1, graph.dim_x + graph.dim_u)), np.ones(1), np.ones(1))
         rule_x = (np.zeros((1, graph.dim_x)), np.ones(1), np.ones(1))
+    models = (python["dynamics"], python["stage"], python["terminal"])
     return _Plan(index["control"], index["stage"], index["dynamics"], index["terminal"], funcs["dynamics"],
-                 funcs["stage"], funcs["terminal"], kernels.contiguous(*rule_tau), kernels.contiguous(*rule_x))
+                 funcs["stage"], funcs["terminal"], kernels.contiguous(*rule_tau), kernels.contiguous(*rule_x),
+                 models if any(m is not None for m in models) else None)
 
 
-def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool) -> Forward:
+def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend) -> Forward:
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     alpha = graph.alpha
     control = _control_arrays(graph.factors[plan.control])
     dyn = graph.factors[plan.dynamics]
     Q = kernels.contiguous(dyn.noise_cov)[0]
-    if plan.f is None:
+    if dyn.affine is not None:
         F, c, _ = kernels.contiguous(*dyn.affine)
         low = high = np.zeros(du)
     else:
@@ -471,9 +479,15 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool) -> Forw
     y_T = np.zeros(0) if terminal is None else kernels.contiguous(terminal.measurement.target[0])[0]
     initial = graph.initial
     m0, P0 = kernels.contiguous(initial.target(0), initial.noise(0, alpha))
-    out = kernels.run_forward_sweep(
-        plan.f, plan.h, plan.h_T, m0, P0, Q, F, c, low, high, *control, E, y_star, E_T, y_T, float(alpha),
-        *plan.rule_tau, *plan.rule_x, bool(condition))
+    arguments = (m0, P0, Q, F, c, low, high, *control, E, y_star, E_T, y_T, float(alpha), *plan.rule_tau,
+                 *plan.rule_x, bool(condition))
+    if plan.python is None:
+        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments)
+    else:
+        with kernels.python_functions(*plan.python) as py:
+            out = kernels.run_forward_sweep(plan.f or py.f, plan.h or py.h, plan.h_T or py.h_T, *arguments)
+        _raise_python_error(py, ("dynamics", stage.name if stage else "", terminal.name if terminal else ""),
+                            (0, 0, T))
     messages, rec, log_lik, status, step = out
     if status != 0:
         raise _sweep_failure(status, step, messages)
@@ -501,6 +515,20 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool) -> Forw
         log_lik = float("nan")
     return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C,
                    float(log_lik), lin)
+
+
+def _raise_python_error(py, names, offsets) -> None:
+    """Raise what a user's Python model function did inside a compiled sweep: a wrong shape as the located
+    NumericalError the Python-stepped sweep gives, anything else unchanged (as it would propagate there)."""
+    error = py.error
+    if error is None:
+        return
+    if isinstance(error, kernels.ShapeError):
+        slot, calls = py.where
+        raise NumericalError(f"{names[slot]} factor: function returned shape {list(error.shape)} for "
+                             f"{error.expected[0]} points, expected [{error.expected[0]}, {error.expected[1]}]",
+                             time_step=offsets[slot] + calls) from None
+    raise error
 
 
 _SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
@@ -740,9 +768,9 @@ def forward_batch(graphs, backend=None) -> list:
     with np.errstate(over="ignore", invalid="ignore"):
         for j, graph in enumerate(graphs):
             plan = _compiled_plan(graph, backend)
-            if plan is not None:
+            if plan is not None and plan.python is None:  # numpy models: the stacked calls below
                 try:
-                    out[j] = _compiled_forward(graph, plan, True)
+                    out[j] = _compiled_forward(graph, plan, True, backend)
                 except Exception as error:
                     out[j] = error
             else:

@@ -17,8 +17,10 @@ first-class functions: one compiled sweep serves every model, and it is cached o
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import threading
 
 import numba as nb
 import numpy as np
@@ -1054,8 +1056,104 @@ def _as_function(fn, signature, what) -> CompiledFunction:
 
 @functools.cache
 def _compiled_function(fn, signature) -> CompiledFunction:
-    fn.compile(signature.args)
+    if signature.args not in fn.overloads:
+        fn.compile(signature.args)
     return CompiledFunction(fn, signature)
+
+
+# --- Python model functions called back from the compiled sweeps ------------------------------
+#
+# A user's numpy f, h, h_T run inside the compiled sweeps through these three numba functions, which leave
+# nopython mode (``numba.objmode``, ~2 us a call) to call the function of the current thread's
+# :func:`python_functions` block. An exception must not escape them (numba's first-class function calls
+# cannot propagate one: the process would crash), so :func:`_callback` records it and answers NaN of the
+# expected shape, which the sweep reports as non-finite; the caller then raises the recorded exception
+# (or reruns the Python-stepped sweep for its located message).
+
+_python = threading.local()
+
+
+class ShapeError(ValueError):
+    """A Python model function returned an array of the wrong shape (``shape``, ``expected``)."""
+
+    def __init__(self, shape, expected) -> None:
+        super().__init__(f"function returned shape {list(shape)}, expected {list(expected)}")
+        self.shape, self.expected = tuple(shape), tuple(expected)
+
+
+def _callback(slot: int, *args):
+    try:
+        fn, width = _python.functions[slot]
+        _python.calls[slot] += 1
+        y = np.ascontiguousarray(fn(*args), dtype=np.float64)
+        if y.shape == (args[0].shape[0], width):
+            return y
+        raise ShapeError(y.shape, (args[0].shape[0], width))
+    except BaseException as error:  # noqa: B036 - KeyboardInterrupt too: nothing may escape
+        try:
+            if _python.error is None:
+                _python.error = error
+                _python.where = (slot, _python.calls[slot] - 1)
+            return np.full((args[0].shape[0], _python.functions[slot][1]), np.nan)
+        except BaseException:  # noqa: B036
+            return np.full((args[0].shape[0], _python.widths[slot]), np.nan)
+
+
+@nb.njit(STAGE_SIGNATURE, cache=True)
+def _python_f(x, u):
+    with nb.objmode(y="float64[:, ::1]"):
+        y = _callback(0, x, u)
+    return y
+
+
+@nb.njit(STAGE_SIGNATURE, cache=True)
+def _python_h(x, u):
+    with nb.objmode(y="float64[:, ::1]"):
+        y = _callback(1, x, u)
+    return y
+
+
+@nb.njit(STATE_SIGNATURE, cache=True)
+def _python_h_T(x):
+    with nb.objmode(y="float64[:, ::1]"):
+        y = _callback(2, x)
+    return y
+
+
+class PythonFunctions:
+    """The compiled stand-ins of a block's Python model functions (``f``, ``h``, ``h_T``: each a
+    :class:`CompiledFunction`, or None when not given) and, after the block, the first exception one of
+    them raised (``error``, a :class:`ShapeError` for a wrong shape) with ``where`` = (0 for f, 1 for h, 2
+    for h_T; the number of that function's calls before the failing one, i.e. its time step in a sweep)."""
+
+    def __init__(self, f, h, h_T) -> None:
+        self.f = None if f is None else _compiled_function(_python_f, STAGE_SIGNATURE)
+        self.h = None if h is None else _compiled_function(_python_h, STAGE_SIGNATURE)
+        self.h_T = None if h_T is None else _compiled_function(_python_h_T, STATE_SIGNATURE)
+        self.error: BaseException | None = None
+        self.where: tuple[int, int] | None = None
+
+
+@contextlib.contextmanager
+def python_functions(f=None, h=None, h_T=None):
+    """A block in which the compiled sweeps may call Python model functions: f(x, u) -> [N, dx], h(x, u) ->
+    [N, dz], h_T(x) -> [N, dzT], each given as (function, output width) or None. Yields the
+    :class:`PythonFunctions` to pass to the sweeps; its ``error`` and ``where`` are set when the block ends
+    (nested blocks and other threads keep their own functions)."""
+    entries = (f, h, h_T)
+    names = ("functions", "widths", "calls", "error", "where")
+    previous = tuple(getattr(_python, name, None) for name in names)
+    _python.functions = tuple((lambda *a: None, 0) if e is None else e for e in entries)
+    _python.widths = tuple(0 if e is None else e[1] for e in entries)
+    _python.calls = [0, 0, 0]
+    _python.error = _python.where = None
+    out = PythonFunctions(f, h, h_T)
+    try:
+        yield out
+    finally:
+        out.error, out.where = _python.error, _python.where
+        for name, value in zip(names, previous):
+            setattr(_python, name, value)
 
 
 def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,

@@ -26,6 +26,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 from . import _checks, kernels
+from .problem import FunctionDynamics
 
 
 class Model(Protocol):
@@ -194,8 +195,9 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
                     clip: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Noise-free rollouts from ``task.x0.mean`` of u_t = ubar_t + a k_t + K_t (x_t - xbar_t), one per step
     size a in ``alphas`` (default [1]; k and xbar default to 0), the commanded actions clipped to the
-    task's limits when ``clip``: (x [n, T+1, dx], u [n, T, du], summed costs [n]). One compiled call when
-    the task's f, h and h_T are numba functions (the built-in tasks), else one ``transition`` per step.
+    task's limits when ``clip``: (x [n, T+1, dx], u [n, T, du], summed costs [n]). One compiled call for a
+    FunctionDynamics task (numba functions called directly, numpy ones called back through
+    :func:`i2c_fg.kernels.python_functions`), else one ``transition`` per step in Python.
     ubar [T, du], K [T, du, dx], k [T, du], xbar [T+1, dx] (its last row unused)."""
     T, dx, du = task.horizon, task.dim_x, task.dim_u
     k = np.zeros((T, du)) if k is None else k
@@ -203,16 +205,26 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
     alphas = np.ones(1) if alphas is None else np.asarray(alphas, dtype=np.float64)
     limits = task.action_limits
     low, high = (np.full(du, -np.inf), np.full(du, np.inf)) if limits is None else limits
-    f, cost = getattr(task.dynamics, "f", None), task.cost
-    if is_compiled(task):
+    cost = task.cost
+    if isinstance(task.dynamics, FunctionDynamics):  # time-invariant f(x, u): the compiled loop
         Z, W = cost.targets(T)
         z_T, W_T = ((cost.terminal_target, cost.terminal_weight) if cost.has_terminal
                     else (np.zeros(0), np.zeros((0, 0))))
-        return kernels.affine_rollouts(
-            kernels.as_stage_function(f), cost.h and kernels.as_stage_function(cost.h),
-            cost.terminal_h and kernels.as_state_function(cost.terminal_h),
-            *kernels.contiguous(task.x0.mean, xbar, ubar, K, k, alphas, low, high), bool(clip),
-            *kernels.contiguous(Z, W, z_T, W_T))
+        arrays = (*kernels.contiguous(task.x0.mean, xbar, ubar, K, k, alphas, low, high), bool(clip),
+                  *kernels.contiguous(Z, W, z_T, W_T))
+        f, h, h_T = task.dynamics.f, cost.h, cost.terminal_h
+        python = [None if g is None or kernels.is_compiled(g) else (g, width)
+                  for g, width in ((f, dx), (h, cost.dim_z), (h_T, z_T.shape[0]))]
+        compiled = (kernels.as_stage_function(f) if python[0] is None else None,
+                    kernels.as_stage_function(h) if h is not None and python[1] is None else None,
+                    kernels.as_state_function(h_T) if h_T is not None and python[2] is None else None)
+        if not any(python):
+            return kernels.affine_rollouts(*compiled, *arrays)
+        with kernels.python_functions(*python) as py:  # numpy models called back from the compiled loop
+            out = kernels.affine_rollouts(compiled[0] or py.f, compiled[1] or py.h, compiled[2] or py.h_T, *arrays)
+        if py.error is not None:
+            raise py.error  # what the user's function raised (a ShapeError for a wrong shape)
+        return out
 
     def controller(t: int, x: np.ndarray) -> np.ndarray:
         u = ubar[t] + alphas[:, None] * k[t] + (x - xbar[t]) @ K[t].T

@@ -9,7 +9,7 @@ import pytest
 
 import i2c_fg as i2c
 from i2c_fg import kernels
-from i2c_fg.estep import _compiled_plan, estep, forward
+from i2c_fg.estep import _compiled_plan, _evaluate, _forward_steps, estep, forward
 from i2c_fg.graph import ControlGraph
 from i2c_fg.tasks import pendulum
 
@@ -143,3 +143,70 @@ def test_non_finite_dynamics_in_the_compiled_sweep_names_the_step():
     with pytest.raises(i2c.NumericalError, match="non-finite") as caught:
         forward(graph, i2c.Cubature())
     assert caught.value.time_step == 0
+
+
+# ---- a user's numpy model functions, called back from the compiled sweep -----------------------------
+
+def python_pendulum_graph(seed: int, f=None):
+    """random_pendulum_graph with the model functions as plain Python callables (the user's case)."""
+    task = pendulum.make(horizon=30, seed=seed)
+    dyn = i2c.FunctionDynamics(f or (lambda x, u: pendulum.dynamics(x, u)), 2, 1,
+                               noise_cov=task.dynamics.noise_cov)
+    c = task.cost
+    cost = i2c.QuadraticCost(c.target, c.weight, h=lambda x, u: pendulum.features(x, u),
+                             terminal_target=c.terminal_target, terminal_weight=c.terminal_weight,
+                             terminal_h=lambda x: pendulum.terminal_features(x))
+    task = i2c.Task(dyn, cost, task.x0, task.horizon, action_limits=task.action_limits)
+    rng = np.random.default_rng(seed)
+    prior = i2c.LinearGaussianPolicy(0.3 * rng.standard_normal((30, 1, 2)), rng.standard_normal((30, 1)),
+                                     np.broadcast_to(0.2 + rng.random() * np.eye(1), (30, 1, 1)))
+    return ControlGraph.from_task(task, prior, alpha=0.5 + rng.random())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_python_models_called_back_from_the_compiled_sweep_equal_the_python_stepped_sweep(seed):
+    graph = python_pendulum_graph(seed)
+    plan = _compiled_plan(graph, i2c.Cubature())
+    assert plan is not None and plan.python is not None and plan.f is None  # the callback path
+    called_back = forward(graph, i2c.Cubature())
+    stepped = _evaluate(_forward_steps(graph, i2c.Cubature(), True))
+    for name in ("filtered_mean", "filtered_cov", "predicted_mean", "predicted_cov", "terminal_mean",
+                 "terminal_cov"):
+        np.testing.assert_allclose(getattr(called_back, name), getattr(stepped, name), rtol=0, atol=ROUND_OFF)
+    assert called_back.log_likelihood == pytest.approx(stepped.log_likelihood, rel=ROUND_OFF)
+
+
+def test_a_failing_python_model_inside_the_compiled_sweep_raises_as_it_would_in_python():
+    class Boom(RuntimeError):
+        pass
+
+    def raises(x, u):  # fine on the Task's probe (one state), failing on the sweep's points
+        if x.shape[0] > 1:
+            raise Boom("the user's f failed")
+        return pendulum.dynamics(x, u)
+
+    with pytest.raises(Boom, match="the user's f failed"):  # raised, not a crash of the process
+        forward(python_pendulum_graph(0, raises), i2c.Cubature())
+
+    def wrong_shape(x, u):
+        return np.zeros((x.shape[0], 3 if x.shape[0] > 1 else 2))
+
+    with pytest.raises(i2c.NumericalError, match=r"dynamics factor: function returned shape \[6, 3\]") as caught:
+        forward(python_pendulum_graph(0, wrong_shape), i2c.Cubature())
+    assert caught.value.time_step == 0
+
+    calls = {"n": 0}
+
+    def interrupted(x, u):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return pendulum.dynamics(x, u)
+
+    with pytest.raises(KeyboardInterrupt):
+        forward(python_pendulum_graph(0, interrupted), i2c.Cubature())
+    # the block is left clean: the next sweep of the same thread works and equals the stepped one
+    graph = python_pendulum_graph(1)
+    np.testing.assert_allclose(forward(graph, i2c.Cubature()).filtered_mean,
+                               _evaluate(_forward_steps(graph, i2c.Cubature(), True)).filtered_mean,
+                               rtol=0, atol=ROUND_OFF)

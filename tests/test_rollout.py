@@ -155,3 +155,32 @@ def test_compiled_affine_rollouts_equal_the_python_rollout(name):
         np.testing.assert_allclose(x, ref_x, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(u, ref_u, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(costs, task.trajectory_cost(ref_x, ref_u).sum(axis=1), rtol=1e-12)
+
+
+def test_affine_rollouts_of_a_numpy_model_call_it_back_from_the_compiled_loop():
+    """The same rollouts for a task whose f and h are plain Python callables (called back through
+    kernels.python_functions), and the user's exception comes out of it unchanged."""
+    base = i2c.tasks.make("pendulum")
+    c = base.cost
+    calls = {"n": 0}
+
+    def f(x, u):
+        calls["n"] += 1
+        if calls["n"] > 10**6:
+            raise RuntimeError("the user's f failed")
+        return base.dynamics.f(x, u)
+
+    dyn = i2c.FunctionDynamics(f, 2, 1, noise_cov=base.dynamics.noise_cov)
+    cost = i2c.QuadraticCost(c.target, c.weight, h=lambda x, u: c.h(x, u), terminal_target=c.terminal_target,
+                             terminal_weight=c.terminal_weight, terminal_h=lambda x: c.terminal_h(x))
+    task = i2c.Task(dyn, cost, base.x0, base.horizon, action_limits=base.action_limits)
+    rng = np.random.default_rng(6)
+    ubar, K = rng.uniform(-1.0, 1.0, (100, 1)), 0.05 * rng.standard_normal((100, 1, 2))
+    x, u, costs = affine_rollouts(task, ubar, K)
+    ref_x, ref_u, ref_costs = affine_rollouts(base, ubar, K)  # the compiled task
+    np.testing.assert_allclose(x, ref_x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(costs, ref_costs, rtol=1e-12)
+    assert calls["n"] > 100  # called back once per step (the Task's probe was the first)
+    calls["n"] = 10**6
+    with pytest.raises(RuntimeError, match="the user's f failed"):
+        affine_rollouts(task, ubar, K)

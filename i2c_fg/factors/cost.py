@@ -31,7 +31,8 @@ class CostFactor:
     measurement: whitened targets and weights, one row block per step; h: None or batched
     h(v [N, n]) -> [N, dz] of the factor's input v (tau or x); dim_x: splits tau; on_state: the
     input is x alone; affine: the exact linear form when h is None; name: for messages; compiled: the
-    task's h (h_T) when it is a numba function, for the compiled sweep, else None.
+    task's h (h_T) when it is a numba function, for the compiled sweep, else None; model: the task's h(x, u)
+    (h_T(x)) when it is not compiled, for the compiled sweep to call back, else None.
     """
 
     measurement: WhitenedMeasurement
@@ -42,6 +43,7 @@ class CostFactor:
     affine: LinearGaussian | None
     name: str = "cost"
     compiled: object | None = None
+    model: Callable | None = None
     kind: ClassVar[str] = "measurement"
     is_cost: ClassVar[bool] = True
 
@@ -54,7 +56,9 @@ class CostFactor:
             return None
         h = None if cost.h is None else (lambda tau, h=cost.h, dx=dim_x: h(tau[:, :dx], tau[:, dx:]))
         compiled = kernels.as_stage_function(cost.h) if kernels.is_compiled(cost.h) else None
-        return cls(m, h, range(horizon), dim_x, False, _affine(m) if cost.h is None else None, "cost", compiled)
+        model = cost.h if compiled is None else None
+        return cls(m, h, range(horizon), dim_x, False, _affine(m) if cost.h is None else None, "cost", compiled,
+                   model)
 
     @classmethod
     def terminal(cls, cost, horizon: int, dim_x: int) -> CostFactor | None:
@@ -66,7 +70,8 @@ class CostFactor:
             return None
         affine = _affine(m) if cost.terminal_h is None else None
         compiled = kernels.as_state_function(cost.terminal_h) if kernels.is_compiled(cost.terminal_h) else None
-        return cls(m, cost.terminal_h, (horizon,), dim_x, True, affine, "terminal cost", compiled)
+        model = cost.terminal_h if compiled is None else None
+        return cls(m, cost.terminal_h, (horizon,), dim_x, True, affine, "terminal cost", compiled, model)
 
     def keys(self, t: int) -> Keys:
         return Keys((X(t),) if self.on_state else (X(t), U(t)), None)

@@ -19,6 +19,7 @@ from gtsam.symbol_shorthand import U, X
 from .. import kernels
 from ..gaussian import LinearGaussian
 from ..inference import checked_moments, statistical_linearization
+from ..problem import FunctionDynamics
 from .base import Keys, affine_at
 
 
@@ -29,7 +30,9 @@ class DynamicsFactor:
     transition: the task's f_t(x, sat(u)) (``Task.transition``); jacobian: batched
     d f / d [x, u] [N, dx, dx+du] of the applied action, or None; limits: the action limits
     (None: unbounded); dim_x; noise: Sigma_eta [T, dx, dx]; affine: exact (F, c, 0) or None; compiled: the
-    task's f when it is a numba function (the compiled sweep applies the action limits itself), else None.
+    task's f when it is a numba function (the compiled sweep applies the action limits itself), else None;
+    model: a time-invariant f(x, u) of the task (FunctionDynamics) that is not compiled, for the compiled
+    sweep to call back, else None.
     """
 
     transition: Callable[[np.ndarray, np.ndarray, int], np.ndarray]
@@ -39,6 +42,7 @@ class DynamicsFactor:
     noise_cov: np.ndarray
     affine: LinearGaussian | None
     compiled: object | None = None
+    model: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
     kind: ClassVar[str] = "dynamics"
     is_cost: ClassVar[bool] = False
 
@@ -52,9 +56,10 @@ class DynamicsFactor:
         if exact is not None:
             F, c = exact
             affine = LinearGaussian(np.ascontiguousarray(F), c, np.zeros((T, dx, dx)))
-        f = getattr(task.dynamics, "f", None)  # FunctionDynamics' batched model (LinearDynamics is affine)
+        f = task.dynamics.f if isinstance(task.dynamics, FunctionDynamics) else None  # time-invariant f(x, u)
         compiled = kernels.as_stage_function(f) if affine is None and kernels.is_compiled(f) else None
-        return cls(task.transition, task.dynamics.jacobian, task.action_limits, dx, noise, affine, compiled)
+        model = f if affine is None and compiled is None else None
+        return cls(task.transition, task.dynamics.jacobian, task.action_limits, dx, noise, affine, compiled, model)
 
     @property
     def steps(self) -> range:
