@@ -263,6 +263,9 @@ def answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception
         else:
             out[j] = _attempt(request.compute)
     for members in esteps.values():
+        if len(members) == 1:  # nothing to stack: the ordinary E-step (compiled, numpy models called back)
+            out[members[0]] = _attempt(requests[members[0]].compute)
+            continue
         first = requests[members[0]]
         answers = estep_batch([requests[j].graph for j in members], first.backend, first.smoother)
         for j, answer in zip(members, answers):
