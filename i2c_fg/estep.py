@@ -492,7 +492,7 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend
     if status != 0:
         raise _sweep_failure(status, step, messages)
     prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C = messages
-    lin_K, lin_k, lin_S, st_mu, st_S, st_C, dyn_mu, dyn_S, dyn_C, tm_mu, tm_S, tm_C = rec
+    lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O = rec
     _check_finite(("predicted state covariance", pred_cov), ("predicted mean", pred_mean),
                   ("filtered mean", filt_mean))
     lin = Linearization()
@@ -502,13 +502,13 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend
         elif i == plan.control:
             lin[i] = LinearGaussian(lin_K, lin_k, lin_S)
         elif i == plan.dynamics:
-            lin[i] = _linearize_records(family, (dyn_mu, dyn_S, dyn_C, filt_mean, filt_cov))
+            lin[i] = LinearGaussian(dyn_H, dyn_b, dyn_O)
         elif not condition:
             lin[i] = None
         elif i == plan.stage:
-            lin[i] = _linearize_records(family, (st_mu, st_S, st_C, prior_mean, prior_cov))
+            lin[i] = LinearGaussian(st_H, st_b, st_O)
         else:
-            lin[i] = _linearize_records(family, (tm_mu, tm_S, tm_C, pred_mean[T:], pred_cov[T:]))
+            lin[i] = LinearGaussian(tm_H, tm_b, tm_O)
     if condition:
         log_lik += sum(f.log_normalizer(alpha) for f in graph.costs)
     else:

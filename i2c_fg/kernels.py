@@ -406,10 +406,17 @@ def innovation_log_density(v, L):
 
 
 @_jit
+def linear_form(L, m, mu_y, S_y, C_xy):
+    """The statistical linearisation H = C_xy^T P^-1, b = mu_y - H m, Omega = S_y - H C_xy from the lower
+    Cholesky factor L of P: (H [dy, dx], b [dy], Omega [dy, dy])."""
+    H = np.ascontiguousarray(cho_solve(L, C_xy).T)
+    return H, mu_y - mv(H, m), symmetrize(S_y - mm(H, C_xy))
+
+
+@_jit
 def linear_from_moments(mu_y, S_y, C_xy, m, P):
-    """Statistical linearisations H = C_xy^T P^-1, b = mu_y - H m, Omega = S_y - H C_xy over a stack
-    [S, ...]: (H [S, dy, dx], b [S, dy], Omega [S, dy, dy], info) with info = 1 + the first step whose
-    P is not positive definite (0: none)."""
+    """:func:`linear_form` over a stack [S, ...]: (H [S, dy, dx], b [S, dy], Omega [S, dy, dy], info) with
+    info = 1 + the first step whose P is not positive definite (0: none)."""
     S, dy, dx = mu_y.shape[0], mu_y.shape[1], m.shape[1]
     H = np.empty((S, dy, dx))
     b = np.empty((S, dy))
@@ -418,10 +425,7 @@ def linear_from_moments(mu_y, S_y, C_xy, m, P):
         L, info = cholesky(P[s])
         if info != 0:
             return H, b, Omega, s + 1
-        Hs = np.ascontiguousarray(cho_solve(L, C_xy[s]).T)
-        H[s] = Hs
-        b[s] = mu_y[s] - mv(Hs, m[s])
-        Omega[s] = symmetrize(S_y[s] - mm(Hs, C_xy[s]))
+        H[s], b[s], Omega[s] = linear_form(L, m[s], mu_y[s], S_y[s], C_xy[s])
     return H, b, Omega, 0
 
 
@@ -726,8 +730,9 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     y*_T = E_T h_T(x_T) (E_T x_T when ``term_affine``; skipped without rows). xi, w_m, w_c: the backend's
     rule in d = dx + du; xi_x, w_m_x, w_c_x: in dx (terminal cost).
 
-    Returns the Forward fields, the records for the linearisation (the control prior's forms; the
-    stage, dynamics and terminal moments), the log-likelihood of the innovations and (status, time step):
+    Returns the Forward fields, the linearisation (the control prior's forms; the statistical
+    linearisations (H, b, Omega) of the stage, dynamics and terminal factors at their beliefs), the
+    log-likelihood of the innovations and (status, time step):
     status 0 fine, 1 non-finite dynamics output, 2 non-finite cost output, 3 lost definiteness of a cost
     innovation covariance, 4 of the predicted state covariance, 5 of a belief covariance, 6 and 7: the
     cost innovation or predicted state covariance became non-finite.
@@ -747,15 +752,15 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     lin_K = np.empty((T, du, dx))
     lin_k = np.empty((T, du))
     lin_S = np.empty((T, du, du))
-    st_mu = np.empty((T, r))
-    st_S = np.empty((T, r, r))
-    st_C = np.empty((T, d, r))
-    dyn_mu = np.empty((T, dx))
-    dyn_S = np.empty((T, dx, dx))
-    dyn_C = np.empty((T, d, dx))
-    tm_mu = np.empty((1, rT))
-    tm_S = np.empty((1, rT, rT))
-    tm_C = np.empty((1, dx, rT))
+    st_H = np.empty((T, r, d))
+    st_b = np.empty((T, r))
+    st_O = np.empty((T, r, r))
+    dyn_H = np.empty((T, dx, d))
+    dyn_b = np.empty((T, dx))
+    dyn_O = np.empty((T, dx, dx))
+    tm_H = np.empty((1, rT, dx))
+    tm_b = np.empty((1, rT))
+    tm_O = np.empty((1, rT, rT))
     noise_y = np.eye(r) / alpha
     zero_r = np.zeros(r)
     zero_rr = np.zeros((r, r))
@@ -779,16 +784,15 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             if stage_affine:
                 mu_y, S_y, C_vy = affine_moments(E[t], zero_r, zero_rr, mu, C)
             else:
-                X, info = sigma_points(mu, C, xi)
+                Lc, info = cholesky(C)
                 if info != 0:
                     return _failed(5, t)
+                X = points_from_root(mu, Lc, xi)
                 Y = mmt(h(np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:])), E[t])
                 mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
                 if not finite:
                     return _failed(2, t)
-                st_mu[t] = mu_y
-                st_S[t] = S_y
-                st_C[t] = C_vy
+                st_H[t], st_b[t], st_O[t] = linear_form(Lc, mu, mu_y, S_y, C_vy)
             mu, C, v, L, info = condition_on_measurement(mu, C, mu_y, S_y, C_vy, y_star[t], noise_y)
             if info != 0:
                 return _failed(3 if np.isfinite(S_y).all() else 6, t)
@@ -798,9 +802,10 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
         if dyn_affine:
             mu_y, S_y, C_vy = affine_moments(F[t], c[t], np.zeros((dx, dx)), mu, C)
         else:
-            X, info = sigma_points(mu, C, xi)
+            Lc, info = cholesky(C)
             if info != 0:
                 return _failed(5, t)
+            X = points_from_root(mu, Lc, xi)
             U = np.ascontiguousarray(X[:, dx:])
             for i in range(U.shape[0]):
                 for j in range(du):
@@ -809,9 +814,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
             if not finite:
                 return _failed(1, t)
-            dyn_mu[t] = mu_y
-            dyn_S[t] = S_y
-            dyn_C[t] = C_vy
+            dyn_H[t], dyn_b[t], dyn_O[t] = linear_form(Lc, mu, mu_y, S_y, C_vy)
         mu, C, cross_t, info = predict(mu_y, S_y, C_vy, Q[t])
         cross[t] = cross_t
         if info != 0:
@@ -822,22 +825,21 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
         if term_affine:
             mu_y, S_y, C_vy = affine_moments(E_T, np.zeros(rT), np.zeros((rT, rT)), mu, C)
         else:
-            X, info = sigma_points(mu, C, xi_x)
+            Lc, info = cholesky(C)
             if info != 0:
                 return _failed(5, T)
+            X = points_from_root(mu, Lc, xi_x)
             Y = mmt(h_T(X), E_T)
             mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m_x, w_c_x)
             if not finite:
                 return _failed(2, T)
-            tm_mu[0] = mu_y
-            tm_S[0] = S_y
-            tm_C[0] = C_vy
+            tm_H[0], tm_b[0], tm_O[0] = linear_form(Lc, mu, mu_y, S_y, C_vy)
         mu, C, v, L, info = condition_on_measurement(mu, C, mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha)
         if info != 0:
             return _failed(3 if np.isfinite(S_y).all() else 6, T)
         log_lik += innovation_log_density(v, L)
     return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C),
-            (lin_K, lin_k, lin_S, st_mu, st_S, st_C, dyn_mu, dyn_S, dyn_C, tm_mu, tm_S, tm_C),
+            (lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O),
             log_lik, 0, 0)
 
 
@@ -846,7 +848,7 @@ def _failed(status, t):
     e1 = np.empty((0,))
     e2 = np.empty((0, 0))
     e3 = np.empty((0, 0, 0))
-    return ((e2, e3, e2, e3, e2, e3, e3, e1, e2), (e3, e2, e3, e2, e3, e3, e2, e3, e3, e2, e3, e3), 0.0,
+    return ((e2, e3, e2, e3, e2, e3, e3, e1, e2), (e3, e2, e3, e3, e2, e3, e3, e2, e3, e3, e2, e3), 0.0,
             status, t)
 
 

@@ -20,9 +20,11 @@ the terminal cost uses the state part.
 
 Recommended settings (measured in ``benchmarks/swing_up.py``): cubature, alpha from 20
 with the closed-form update limited to 1 % per iteration, the expert controller with
-Sigma_u = 3 for 200 iterations, then 10 refining feedback iterations (without them the
+Sigma_u = 3 for 160 iterations, then 10 refining feedback iterations (without them the
 executed feedback policy falls over; with the original Sigma_u = 1 the plan costs 40.6
-against 35.0).
+against 35.0) and the Gauss-Newton polish. 160 iterations, as 200, take 9 of the prior seeds
+0 - 9 to the best known cost 28.3735 (seed 8 ends at 42.7 with either); fewer are not safe
+(120 from seed 0 ends in another basin).
 
 PyBullet's URDF has a relative second joint (q_2 = theta_2 - theta_1); the plant
 converts both ways.
@@ -64,5 +66,5 @@ def make(horizon: int = 250, params: PoleChainParams = PARAMS, seed: int = 0, in
         weight=np.diag(np.r_[weights, 1e-4]), terminal_features=chain_terminal_features,
         terminal_target=np.array([0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0]), terminal_weight=np.diag(weights),
         settings={"inference": "cubature", "alpha": 20.0, "alpha_update": "ratio_limited",
-                  "controller": "expert", "sigma_u": 3.0, "iterations": 200, "refine": 10, "polish": 100},
+                  "controller": "expert", "sigma_u": 3.0, "iterations": 160, "refine": 10, "polish": 100},
         seed=seed)
