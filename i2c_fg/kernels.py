@@ -28,6 +28,7 @@ from numba import types
 from numba.core.registry import CPUDispatcher as Dispatcher
 from numba.core.types.function_type import WrapperAddressProtocol
 from numba.experimental.function_type import _get_wrapper_address
+from numba.extending import typeof_impl
 
 #: Compiled model functions of (x, u): dynamics f(x, u) and stage features h(x, u).
 STAGE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1], types.float64[:, ::1])
@@ -1024,6 +1025,7 @@ class CompiledFunction(WrapperAddressProtocol):
     def __init__(self, dispatcher, signature) -> None:
         self.dispatcher, self._signature = dispatcher, signature
         self._address = _get_wrapper_address(dispatcher, signature)
+        self.numba_type = types.FunctionType(signature)
 
     def __wrapper_address__(self) -> int:
         return self._address
@@ -1036,6 +1038,12 @@ class CompiledFunction(WrapperAddressProtocol):
 
     def __reduce__(self):  # the address is this process's: another process looks it up again
         return _compiled_function, (self.dispatcher, self._signature)
+
+
+@typeof_impl.register(CompiledFunction)
+def _typeof_compiled_function(value: CompiledFunction, context):
+    """Its numba type, made once (numba's own typing of the protocol builds it again on every call)."""
+    return value.numba_type
 
 
 def as_stage_function(fn) -> CompiledFunction:
