@@ -197,14 +197,16 @@ def cho_solve(L, B):
 
 
 @_jit
-def qr_r(M):
+def qr_r(M, lead=0, top=0):
     """The upper-triangular factor R [ncol, ncol] of M [nrow, ncol], nrow >= ncol, by Householder reflections
-    (R = Q^T M; the signs of R's rows are whatever the reflections give)."""
+    (R = Q^T M; the signs of R's rows are whatever the reflections give). When the first ``lead`` columns
+    of M are zero below row ``top``, their reflections skip those rows (exact: they only ever meet zeros)."""
     A = M.copy()
     nrow, ncol = A.shape
     for j in range(min(nrow, ncol)):
+        last = top if j < lead else nrow
         norm = 0.0
-        for i in range(j, nrow):
+        for i in range(j, last):
             norm += A[i, j] * A[i, j]
         norm = math.sqrt(norm)
         if norm == 0.0:
@@ -217,20 +219,35 @@ def qr_r(M):
             continue
         for c in range(j + 1, ncol):
             s = v0 * A[j, c]
-            for i in range(j + 1, nrow):
+            for i in range(j + 1, last):
                 s += A[i, j] * A[i, c]
             s *= 2.0 / vv
             A[j, c] -= s * v0
-            for i in range(j + 1, nrow):
+            for i in range(j + 1, last):
                 A[i, c] -= s * A[i, j]
         A[j, j] = alpha
-        for i in range(j + 1, nrow):
+        for i in range(j + 1, last):
             A[i, j] = 0.0
     R = np.zeros((ncol, ncol))
     for i in range(min(nrow, ncol)):
         for c in range(i, ncol):
             R[i, c] = A[i, c]
     return R
+
+
+@_jit
+def whitening_stack(S):
+    """W_t = chol(S_t)^-1 (lower triangular) for a stack of symmetric matrices [T, n, n]: (W, info), info =
+    1 + the first step whose S_t is not positive definite (0: none)."""
+    T, n = S.shape[0], S.shape[1]
+    W = np.zeros((T, n, n))
+    eye = np.eye(n)
+    for t in range(T):
+        L, info = cholesky(S[t])
+        if info != 0:
+            return W, t + 1
+        W[t] = solve_lower(L, eye)
+    return W, 0
 
 
 @_jit
@@ -504,7 +521,7 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
         M[o:o + rows, dx:d] = At[:, dx:]
         M[o:o + rows, d:d + dx] = At[:, :dx]
         M[o:o + rows, ncol - 1] = r[t]
-        Rt = qr_r(M)
+        Rt = qr_r(M, dx, nm + dx)  # w's columns: nonzero in the message's rows and w's prior only
         Rww = np.ascontiguousarray(Rt[:dx, :dx])
         Rwu = np.ascontiguousarray(Rt[:dx, dx:d])
         Rwx = np.ascontiguousarray(Rt[:dx, d:d + dx])

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _checks
+from . import _checks, kernels
 from .gaussian import psd_solve_batched, symmetrize
 
 
@@ -123,14 +123,13 @@ class ExpertPolicy:
         T, dx = self.closed_loop.horizon, self.closed_loop.dim_x
         mean = _checks.stacked("state_mean", self.state_mean, (dx,), T)
         cov = _checks.stacked("state_cov", self.state_cov, (dx, dx), T)
-        try:
-            chol = np.linalg.cholesky(cov)
-        except np.linalg.LinAlgError:
-            raise ValueError("state_cov must be symmetric positive definite") from None
+        whiten, info = kernels.whitening_stack(*kernels.contiguous(cov))
+        if info != 0:
+            raise ValueError("state_cov must be symmetric positive definite")
         object.__setattr__(self, "state_mean", np.ascontiguousarray(mean))
         object.__setattr__(self, "state_cov", np.ascontiguousarray(cov))
         # whitening L_t^-1, formed once for all t (weight() is called at every step of every E-step)
-        object.__setattr__(self, "_whiten", np.linalg.solve(chol, np.broadcast_to(np.eye(dx), chol.shape)))
+        object.__setattr__(self, "_whiten", whiten)
 
     @property
     def horizon(self) -> int:
