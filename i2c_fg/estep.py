@@ -183,7 +183,7 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
     prior (simulated) beliefs of the control prior.
 
     Graphs of the standard shape (initial, control, stage and terminal cost, dynamics) with a point-set
-    backend sweep in one compiled call (:func:`i2c_fg.kernels.forward_sweep`): numba model functions
+    backend sweep in one compiled call (:func:`i2c_fg.kernels.run_forward_sweep`): numba model functions
     (``compiled``) are called directly, a user's numpy ones (``model``) through
     :func:`i2c_fg.kernels.python_functions`; when one of those fails the Python-stepped sweep runs instead
     and raises its located error. Every other graph steps in Python around the user's batched

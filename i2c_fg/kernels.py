@@ -1,18 +1,21 @@
 """Compiled (numba) kernels of the E-step: the small dense algebra of one time step, and whole sweeps.
 
 Every kernel is one step of :mod:`i2c_fg.estep` (the maths is written there) on float64 C-contiguous
-arrays; the Python sweep calls them step by step around the user's batched numpy functions, and the
-compiled sweep (:func:`forward_sweep`) composes the same kernels with numba-compiled model functions
-(the built-in tasks'), so a step has one implementation. Failures are reported by an ``info`` code
-(0: fine; k > 0: the k-th leading minor of a factorisation failed), never by an exception, so the
-caller names the step and the time step.
+arrays. The compiled sweep (:func:`run_forward_sweep`) composes them with the model functions: numba
+ones (the built-in tasks') called directly, a user's numpy ones called back through
+:func:`python_functions`; the Python-stepped sweep of :mod:`i2c_fg.estep` (graphs of other shapes,
+multi-start's stacked calls) calls the same kernels step by step, so a step has one implementation.
+Failures are reported by an ``info`` code (0: fine; k > 0: the k-th leading minor of a factorisation
+failed), never by an exception, so the caller names the step and the time step. The Gauss-Newton
+baselines' Riccati sweep, box QP and line-search rollouts are here too.
 
-Sizes are small (d = dx + du <= ~12), so Cholesky, triangular solves and the Householder QR are
-written as loops: below ~20 they beat a LAPACK call, whose dispatch alone costs a microsecond.
+Sizes are small (d = dx + du <= ~12), so products, Cholesky, triangular solves and the Householder QR
+are written as loops: numba sends ``@`` to BLAS, whose dispatch alone costs about a microsecond.
 
-Model functions passed to the compiled sweep have the signatures :data:`STAGE_SIGNATURE`
+Model functions passed to the compiled sweeps have the signatures :data:`STAGE_SIGNATURE`
 f(x [N, dx], u [N, du]) -> [N, dy] and :data:`STATE_SIGNATURE` h(x [N, dx]) -> [N, dy] (numba
-first-class functions: one compiled sweep serves every model, and it is cached on disk).
+first-class functions, passed as :class:`CompiledFunction`: one compiled sweep serves every model, and
+it is cached on disk).
 """
 
 from __future__ import annotations
