@@ -53,8 +53,9 @@ class Polished(NamedTuple):
 
 
 def rollout_cost(task: Task, policy) -> float:
-    """The noise-free rollout cost of a policy's mean from the mean initial state (one compiled call for a
-    linear controller on a task whose dynamics and cost features are numba functions)."""
+    """The noise-free rollout cost of a policy's mean from the mean initial state (a linear controller on a
+    FunctionDynamics task: one compiled loop, :func:`i2c_fg.rollout.affine_rollouts`, which checks the
+    controller's horizon and dimensions)."""
     if isinstance(policy, LinearGaussianPolicy):
         return float(affine_rollouts(task, policy.k, policy.K)[2][0])
     x, u = rollout(task, policy, task.x0.mean)

@@ -184,9 +184,10 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
 
     Graphs of the standard shape (initial, control, stage and terminal cost, dynamics) with a point-set
     backend sweep in one compiled call (:func:`i2c_fg.kernels.run_forward_sweep`): numba model functions
-    (``compiled``) are called directly, a user's numpy ones (``model``) through
-    :func:`i2c_fg.kernels.python_functions`; when one of those fails the Python-stepped sweep runs instead
-    and raises its located error. Every other graph steps in Python around the user's batched
+    (``compiled``) are called directly, a user's numpy ones (``model``) are called back through
+    :func:`i2c_fg.kernels.python_functions` (what they raise propagates; a wrong shape is a NumericalError at
+    its time step; a belief the compiled sweep cannot factor reruns the Python-stepped sweep, which takes
+    eigen-roots). Every other graph steps in Python around the user's batched
     functions, one call per factor and step, with the same compiled kernels for the algebra
     (:func:`forward_batch` sweeps several such graphs side by side).
 
@@ -481,16 +482,23 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend
     m0, P0 = kernels.contiguous(initial.target(0), initial.noise(0, alpha))
     arguments = (m0, P0, Q, F, c, low, high, *control, E, y_star, E_T, y_T, float(alpha), *plan.rule_tau,
                  *plan.rule_x, bool(condition))
+    names = ("dynamics", "cost", "terminal cost")
     if plan.python is None:
         out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments)
     else:
-        with kernels.python_functions(*plan.python) as py:
-            out = kernels.run_forward_sweep(plan.f or py.f, plan.h or py.h, plan.h_T or py.h_T, *arguments)
-        _raise_python_error(py, ("dynamics", stage.name if stage else "", terminal.name if terminal else ""),
-                            (0, 0, T))
+        python = tuple(m is not None for m in plan.python)
+        try:
+            with kernels.python_functions(*plan.python):
+                out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, python=python)
+        except kernels.ShapeError as error:
+            raise NumericalError(f"{names[error.slot]} factor: function returned shape {list(error.shape)} for "
+                                 f"{error.expected[0]} points, expected {list(error.expected)}",
+                                 time_step=error.t) from None
+        if out[3] == 5:  # a belief the compiled sweep cannot factor: the Python-stepped sweep takes eigen-roots
+            return _evaluate(_forward_steps(graph, backend, condition))
     messages, rec, log_lik, status, step = out
     if status != 0:
-        raise _sweep_failure(status, step, messages)
+        raise _sweep_failure(status, step, T)
     prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C = messages
     lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O = rec
     _check_finite(("predicted state covariance", pred_cov), ("predicted mean", pred_mean),
@@ -517,31 +525,20 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend
                    float(log_lik), lin)
 
 
-def _raise_python_error(py, names, offsets) -> None:
-    """Raise what a user's Python model function did inside a compiled sweep: a wrong shape as the located
-    NumericalError the Python-stepped sweep gives, anything else unchanged (as it would propagate there)."""
-    error = py.error
-    if error is None:
-        return
-    if isinstance(error, kernels.ShapeError):
-        slot, calls = py.where
-        raise NumericalError(f"{names[slot]} factor: function returned shape {list(error.shape)} for "
-                             f"{error.expected[0]} points, expected [{error.expected[0]}, {error.expected[1]}]",
-                             time_step=offsets[slot] + calls) from None
-    raise error
-
-
 _SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
-                   2: "cost factor: function returned non-finite values",
+                   2: "{cost} factor: function returned non-finite values",
                    3: "the cost innovation covariance lost positive definiteness",
                    4: "the predicted state covariance lost positive definiteness",
                    5: "the belief covariance is not positive definite",
                    6: "non-finite values in the cost innovation covariance",
-                   7: "non-finite values in the predicted state covariance"}
+                   7: "non-finite values in the predicted state covariance",
+                   8: "{cost} factor: function returned an array of the wrong shape (or raised inside numba)",
+                   9: "dynamics factor: function returned an array of the wrong shape (or raised inside numba)"}
 
 
-def _sweep_failure(status: int, step: int, messages) -> NumericalError:
-    return NumericalError(_SWEEP_FAILURES[int(status)], time_step=int(step))
+def _sweep_failure(status: int, step: int, horizon: int) -> NumericalError:
+    cost = "terminal cost" if step == horizon else "cost"
+    return NumericalError(_SWEEP_FAILURES[int(status)].format(cost=cost), time_step=int(step))
 
 
 # --- the backward passes --------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import signal
 import threading
 
 import numba as nb
@@ -743,7 +744,7 @@ def _no_state_function(x):
 def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                    expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                    E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
-                   dyn_affine, stage_affine, term_affine):
+                   dyn_affine, stage_affine, term_affine, py_f, py_h, py_h_T):
     """The forward sweep of :func:`i2c_fg.estep.forward` for the standard graph: x_0's prior; the control
     prior (expert mixture when ``expert``, else the affine (Kc, kc, Sc)); the stage cost
     y*_t = E_t h(x, u) + N(0, I / alpha) (E_t tau when ``stage_affine``; skipped when E has no rows); the
@@ -756,7 +757,9 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     log-likelihood of the innovations and (status, time step):
     status 0 fine, 1 non-finite dynamics output, 2 non-finite cost output, 3 lost definiteness of a cost
     innovation covariance, 4 of the predicted state covariance, 5 of a belief covariance, 6 and 7: the
-    cost innovation or predicted state covariance became non-finite.
+    cost innovation or predicted state covariance became non-finite, 8 and 9: a cost or the dynamics
+    function returned an array of the wrong shape (a numba function that raised returns [0, 0]). py_f,
+    py_h, py_h_T: call the :func:`python_functions` block's Python function instead.
     """
     T, dx, _ = Q.shape
     du = kc.shape[1]
@@ -809,7 +812,10 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                 if info != 0:
                     return _failed(5, t)
                 X = points_from_root(mu, Lc, xi)
-                Y = mmt(h(np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:])), E[t])
+                Z = _stage(h, py_h, 1, t, np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
+                if not _shape_ok(Z, X.shape[0], E.shape[2]):
+                    return _failed(8, t)
+                Y = mmt(Z, E[t])
                 mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
                 if not finite:
                     return _failed(2, t)
@@ -831,7 +837,9 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             for i in range(U.shape[0]):
                 for j in range(du):
                     U[i, j] = min(max(U[i, j], low[j]), high[j])
-            Y = f(np.ascontiguousarray(X[:, :dx]), U)
+            Y = _stage(f, py_f, 0, t, np.ascontiguousarray(X[:, :dx]), U)
+            if not _shape_ok(Y, X.shape[0], dx):
+                return _failed(9, t)
             mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
             if not finite:
                 return _failed(1, t)
@@ -850,7 +858,10 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             if info != 0:
                 return _failed(5, T)
             X = points_from_root(mu, Lc, xi_x)
-            Y = mmt(h_T(X), E_T)
+            Z = _state(h_T, py_h_T, T, X)
+            if not _shape_ok(Z, X.shape[0], E_T.shape[1]):
+                return _failed(8, T)
+            Y = mmt(Z, E_T)
             mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m_x, w_c_x)
             if not finite:
                 return _failed(2, T)
@@ -888,13 +899,14 @@ def _identity_state(x):
     return x.copy()
 
 
-def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T):
+def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T, py_f, py_h, py_h_T):
     """Noise-free rollouts of the affine controllers u_t = ubar_t + a k_t + K_t (x_t - xbar_t), one per step
     size a in ``alphas`` (commanded actions clipped to [low, high] when ``clip``), from x0 through
     f(x, clip(u, low, high)), in one f call per time step for all of them, with their costs
     sum_t (z*_t - h(x_t, u_t))^T Theta_t (...) + the terminal term (z_T: [0] without one); Z [T, dz],
-    W [T, dz, dz] (:meth:`i2c_fg.problem.Task.trajectory_cost`). Returns (x [n, T+1, dx], u [n, T, du],
-    costs [n])."""
+    W [T, dz, dz] (:meth:`i2c_fg.problem.Task.trajectory_cost`); py_*: call the :func:`python_functions`
+    block's Python function instead. Returns (x [n, T+1, dx], u [n, T, du], costs [n], status, time step):
+    status 0 fine, 1 f, 2 h, 3 h_T returned an array of the wrong shape."""
     T, du, dx = K.shape
     n = alphas.shape[0]
     xs = np.empty((n, T + 1, dx))
@@ -918,7 +930,9 @@ def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z
                 u[a, i] = s
                 applied[a, i] = min(max(s, low[i]), high[i])
         us[:, t] = u
-        z = h(x, u)
+        z = _stage(h, py_h, 1, t, x, u)
+        if not _shape_ok(z, n, dz):
+            return xs, us, costs, 2, t
         for a in range(n):
             c = 0.0
             for p in range(dz):
@@ -926,11 +940,15 @@ def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z
                 for q in range(dz):
                     c += e * W[t, p, q] * (Z[t, q] - z[a, q])
             costs[a] += c
-        x = f(x, applied)
+        x = _stage(f, py_f, 0, t, x, applied)
+        if not _shape_ok(x, n, dx):
+            return xs, us, costs, 1, t
         xs[:, t + 1] = x
     m = z_T.shape[0]
     if m > 0:
-        z = h_T(x)
+        z = _state(h_T, py_h_T, T, x)
+        if not _shape_ok(z, n, m):
+            return xs, us, costs, 3, T
         for a in range(n):
             c = 0.0
             for p in range(m):
@@ -938,31 +956,37 @@ def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z
                 for q in range(m):
                     c += e * W_T[p, q] * (z_T[q] - z[a, q])
             costs[a] += c
-    return xs, us, costs
+    return xs, us, costs, 0, 0
 
 
 @functools.cache
 def _compiled_affine_rollouts():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
     f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
-    signature = types.Tuple((a3, a3, a1))(f, f, g, a1, a2, a2, a3, a2, a1, a1, a1, types.boolean, a2, a3, a1, a2)
-    return nb.njit(signature, cache=True, nogil=True)(_affine_rollouts)
+    b, i = types.boolean, types.int64
+    signature = types.Tuple((a3, a3, a1, i, i))(f, f, g, a1, a2, a2, a3, a2, a1, a1, a1, b, a2, a3, a1, a2, b, b, b)
+    return nb.njit(signature, cache=True)(_affine_rollouts)
 
 
-def affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T):
-    """Run the compiled :func:`_affine_rollouts`; f is a compiled model function, h (h_T) one or None for
-    z = [x; u] (z_T = x)."""
-    h = as_stage_function(_stack_features) if h is None else h
-    h_T = as_state_function(_identity_state) if h_T is None else h_T
+def affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T,
+                    python=(False, False, False)):
+    """Run the compiled :func:`_affine_rollouts`; f, h, h_T are compiled model functions, h (h_T) None for
+    z = [x; u] (z_T = x), or called back from the :func:`python_functions` block where ``python`` says so."""
+    py_f, py_h, py_h_T = (bool(p) for p in python)
+    none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
+    f = none_stage if py_f else f
+    h = none_stage if py_h else as_stage_function(_stack_features) if h is None else h
+    h_T = none_state if py_h_T else as_state_function(_identity_state) if h_T is None else h_T
     return _compiled_affine_rollouts()(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, bool(clip), Z, W, z_T,
-                                       W_T)
+                                       W_T, py_f, py_h, py_h_T)
 
 
-def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c):
+def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python):
     """E ||y*_t - E_t h(v)||^2 = ||y*_t - mu_t||^2 + tr S_t under v ~ N(mean_t, cov_t) for a cost family's
     steps (h(x, u) of tau = [x (dx); u], or h_T(x) when ``on_state``), streamed step by step: (costs [S],
     info) with info = 1 + the first step whose cov is not positive definite (the caller takes an
-    eigen-root) or -(1 + the step) whose features are not finite (0: fine)."""
+    eigen-root) or -(1 + the step) whose features are not finite or of the wrong shape (0: fine); python:
+    call the :func:`python_functions` block's Python h (h_T) instead."""
     S = mean.shape[0]
     out = np.empty(S)
     for s in range(S):
@@ -970,9 +994,11 @@ def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c):
         if info != 0:
             return out, s + 1
         if on_state:
-            Z = h_T(X)
+            Z = _state(h_T, python, s, X)
         else:
-            Z = h(np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
+            Z = _stage(h, python, 1, s, np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
+        if not _shape_ok(Z, X.shape[0], E.shape[2]):
+            return out, -(s + 1)
         Y = mmt(Z, E[s])
         n, r = Y.shape
         mu_y = np.zeros(r)
@@ -1001,16 +1027,18 @@ def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c):
 def _compiled_expected_costs():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
     f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
-    signature = types.Tuple((a1, types.int64))(f, g, types.boolean, types.int64, a3, a2, a2, a3, a2, a1, a1)
-    return nb.njit(signature, cache=True, nogil=True)(_expected_costs)
+    b = types.boolean
+    signature = types.Tuple((a1, types.int64))(f, g, b, types.int64, a3, a2, a2, a3, a2, a1, a1, b)
+    return nb.njit(signature, cache=True)(_expected_costs)
 
 
-def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m, w_c):
+def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m, w_c, python: bool = False):
     """Run the compiled :func:`_expected_costs` for a compiled stage h(x, u) (or terminal h_T(x) when
-    ``on_state``)."""
+    ``on_state``), or with ``python`` (h None) the :func:`python_functions` block's Python one."""
     none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
+    h = (none_state if on_state else none_stage) if h is None else h
     return _compiled_expected_costs()(none_stage if on_state else h, h if on_state else none_state, on_state,
-                                      dim_x, E, target, mean, cov, xi, w_m, w_c)
+                                      dim_x, E, target, mean, cov, xi, w_m, w_c, bool(python))
 
 
 def _sweep_signature():
@@ -1020,7 +1048,7 @@ def _sweep_signature():
     return (f, f, g, a1, a2, a3, a3, a2, a1, a1,
             b, a3, a2, a3, a2, a3, a2, a3,
             a3, a2, a2, a1, x, a2, a1, a1, a2, a1, a1, b,
-            b, b, b)
+            b, b, b, b, b, b)
 
 
 @functools.cache
@@ -1029,7 +1057,7 @@ def _compiled_sweep():
     first-class function values), cached on disk."""
     as_stage_function(_no_stage_function)
     as_state_function(_no_state_function)
-    return nb.njit(_sweep_signature(), cache=True, nogil=True)(_forward_sweep)
+    return nb.njit(_sweep_signature(), cache=True)(_forward_sweep)
 
 
 def is_compiled(fn) -> bool:
@@ -1093,106 +1121,98 @@ def _compiled_function(fn, signature) -> CompiledFunction:
 
 # --- Python model functions called back from the compiled sweeps ------------------------------
 #
-# A user's numpy f, h, h_T run inside the compiled sweeps through these three numba functions, which leave
-# nopython mode (``numba.objmode``, ~2 us a call) to call the function of the current thread's
-# :func:`python_functions` block. An exception must not escape them (numba's first-class function calls
-# cannot propagate one: the process would crash), so :func:`_callback` records it and answers NaN of the
-# expected shape, which the sweep reports as non-finite; the caller then raises the recorded exception
-# (or reruns the Python-stepped sweep for its located message).
+# A user's numpy f, h, h_T run inside the compiled sweeps: the sweeps call :func:`_stage` / :func:`_state`,
+# which either call the compiled model function or, for a Python one, leave nopython mode (``numba.objmode``,
+# ~2 us a call) to call the function of the current thread's :func:`python_functions` block. These are
+# direct calls (not numba first-class function calls), so whatever the user's function raises propagates
+# out of the compiled call as usual; signals are held back for the block (see there).
 
 _python = threading.local()
 
 
 class ShapeError(ValueError):
-    """A Python model function returned an array of the wrong shape (``shape``, ``expected``)."""
+    """A Python model function returned an array of the wrong shape: ``slot`` (0 f, 1 h, 2 h_T), time step
+    ``t``, ``shape`` and ``expected``."""
 
-    def __init__(self, shape, expected) -> None:
-        super().__init__(f"function returned shape {list(shape)}, expected {list(expected)}")
-        self.shape, self.expected = tuple(shape), tuple(expected)
-
-
-def _callback(slot: int, *args):
-    try:
-        fn, width = _python.functions[slot]
-        _python.calls[slot] += 1
-        y = np.ascontiguousarray(fn(*args), dtype=np.float64)
-        if y.shape == (args[0].shape[0], width):
-            return y
-        raise ShapeError(y.shape, (args[0].shape[0], width))
-    except BaseException as error:  # noqa: B036 - KeyboardInterrupt too: nothing may escape
-        try:
-            if _python.error is None:
-                _python.error = error
-                _python.where = (slot, _python.calls[slot] - 1)
-            return np.full((args[0].shape[0], _python.functions[slot][1]), np.nan)
-        except BaseException:  # noqa: B036
-            return np.full((args[0].shape[0], _python.widths[slot]), np.nan)
+    def __init__(self, slot: int, t: int, shape, expected) -> None:
+        super().__init__(f"{('f(x, u)', 'h(x, u)', 'h_T(x)')[slot]} returned shape {list(shape)} for "
+                         f"{expected[0]} points, expected {list(expected)} (time step {t})")
+        self.slot, self.t, self.shape, self.expected = slot, t, tuple(shape), tuple(expected)
 
 
-@nb.njit(STAGE_SIGNATURE, cache=True)
-def _python_f(x, u):
-    with nb.objmode(y="float64[:, ::1]"):
-        y = _callback(0, x, u)
+def _call_back(slot: int, t: int, *args):
+    fn, width = _python.functions[slot]
+    y = np.ascontiguousarray(fn(*args), dtype=np.float64)
+    if y.shape != (args[0].shape[0], width):
+        raise ShapeError(slot, t, y.shape, (args[0].shape[0], width))
     return y
 
 
-@nb.njit(STAGE_SIGNATURE, cache=True)
-def _python_h(x, u):
-    with nb.objmode(y="float64[:, ::1]"):
-        y = _callback(1, x, u)
-    return y
+@nb.njit(cache=True)  # no nogil: the Python branch needs the GIL
+def _stage(fn, python, slot, t, x, u):
+    """fn(x, u), or the block's Python function ``slot`` when ``python``."""
+    if python:
+        with nb.objmode(y="float64[:, ::1]"):
+            y = _call_back(slot, t, x, u)
+        return y
+    return fn(x, u)
 
 
-@nb.njit(STATE_SIGNATURE, cache=True)
-def _python_h_T(x):
-    with nb.objmode(y="float64[:, ::1]"):
-        y = _callback(2, x)
-    return y
+@nb.njit(cache=True)
+def _state(fn, python, t, x):
+    """fn(x), or the block's Python h_T when ``python``."""
+    if python:
+        with nb.objmode(y="float64[:, ::1]"):
+            y = _call_back(2, t, x)
+        return y
+    return fn(x)
 
 
-class PythonFunctions:
-    """The compiled stand-ins of a block's Python model functions (``f``, ``h``, ``h_T``: each a
-    :class:`CompiledFunction`, or None when not given) and, after the block, the first exception one of
-    them raised (``error``, a :class:`ShapeError` for a wrong shape) with ``where`` = (0 for f, 1 for h, 2
-    for h_T; the number of that function's calls before the failing one, i.e. its time step in a sweep)."""
-
-    def __init__(self, f, h, h_T) -> None:
-        self.f = None if f is None else _compiled_function(_python_f, STAGE_SIGNATURE)
-        self.h = None if h is None else _compiled_function(_python_h, STAGE_SIGNATURE)
-        self.h_T = None if h_T is None else _compiled_function(_python_h_T, STATE_SIGNATURE)
-        self.error: BaseException | None = None
-        self.where: tuple[int, int] | None = None
+@_jit
+def _shape_ok(y, n, width):
+    """A model function's output is [n, width] (a numba function that raised returns a [0, 0] array)."""
+    return y.shape[0] == n and y.shape[1] == width
 
 
 @contextlib.contextmanager
 def python_functions(f=None, h=None, h_T=None):
     """A block in which the compiled sweeps may call Python model functions: f(x, u) -> [N, dx], h(x, u) ->
-    [N, dz], h_T(x) -> [N, dzT], each given as (function, output width) or None. Yields the
-    :class:`PythonFunctions` to pass to the sweeps; its ``error`` and ``where`` are set when the block ends
-    (nested blocks and other threads keep their own functions)."""
-    entries = (f, h, h_T)
-    names = ("functions", "widths", "calls", "error", "where")
-    previous = tuple(getattr(_python, name, None) for name in names)
-    _python.functions = tuple((lambda *a: None, 0) if e is None else e for e in entries)
-    _python.widths = tuple(0 if e is None else e[1] for e in entries)
-    _python.calls = [0, 0, 0]
-    _python.error = _python.where = None
-    out = PythonFunctions(f, h, h_T)
+    [N, dz], h_T(x) -> [N, dzT], each given as (function, output width) or None (nested blocks and other
+    threads keep their own). Pass ``python=(f is not None, h is not None, h_T is not None)`` to the sweeps."""
+    previous = getattr(_python, "functions", None)
+    _python.functions = tuple((None, 0) if e is None else e for e in (f, h, h_T))
+    # Signals with Python handlers (Ctrl-C's KeyboardInterrupt) are held back while the compiled code runs
+    # (numba turns an exception that a handler raises inside its machinery into a SystemError or a
+    # TypeError): they are delivered when the block ends, and raise there.
+    held = set()
+    if threading.current_thread() is threading.main_thread():
+        held = {s for s in signal.valid_signals() if callable(_handler(s))}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held) if held else None
     try:
-        yield out
+        yield
     finally:
-        out.error, out.where = _python.error, _python.where
-        for name, value in zip(names, previous):
-            setattr(_python, name, value)
+        _python.functions = previous
+        if mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def _handler(signum):
+    try:
+        return signal.getsignal(signum)
+    except (ValueError, OSError):
+        return None
 
 
 def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
-                      E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition):
+                      E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
+                      python=(False, False, False)):
     """Run the compiled sweep; f, h, h_T are compiled model functions, or None for an affine (or absent)
-    family (see :func:`_forward_sweep` for the arguments and results)."""
+    family or one whose ``python`` flag is set (called back from the :func:`python_functions` block; see
+    :func:`_forward_sweep` for the arguments and results)."""
     none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
+    py_f, py_h, py_h_T = (bool(p) for p in python)
     return _compiled_sweep()(
         none_stage if f is None else f, none_stage if h is None else h, none_state if h_T is None else h_T,
         m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T,
         alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
-        f is None, h is None, h_T is None)
+        f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T)

@@ -203,6 +203,13 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
     k = np.zeros((T, du)) if k is None else k
     xbar = np.zeros((T + 1, dx)) if xbar is None else xbar
     alphas = np.ones(1) if alphas is None else np.asarray(alphas, dtype=np.float64)
+    for name, value, shape in (("ubar", ubar, (T, du)), ("K", K, (T, du, dx)), ("k", k, (T, du)),
+                               ("xbar", xbar, (T + 1, dx))):
+        if np.shape(value) != shape:
+            raise ValueError(f"{name} must have shape {list(shape)} (the task's horizon and dimensions), got "
+                             f"shape {list(np.shape(value))}")
+    if alphas.ndim != 1 or alphas.size == 0:
+        raise ValueError(f"alphas must be a non-empty vector, got shape {list(alphas.shape)}")
     limits = task.action_limits
     low, high = (np.full(du, -np.inf), np.full(du, np.inf)) if limits is None else limits
     cost = task.cost
@@ -218,13 +225,14 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
         compiled = (kernels.as_stage_function(f) if python[0] is None else None,
                     kernels.as_stage_function(h) if h is not None and python[1] is None else None,
                     kernels.as_state_function(h_T) if h_T is not None and python[2] is None else None)
-        if not any(python):
-            return kernels.affine_rollouts(*compiled, *arrays)
-        with kernels.python_functions(*python) as py:  # numpy models called back from the compiled loop
-            out = kernels.affine_rollouts(compiled[0] or py.f, compiled[1] or py.h, compiled[2] or py.h_T, *arrays)
-        if py.error is not None:
-            raise py.error  # what the user's function raised (a ShapeError for a wrong shape)
-        return out
+        flags = tuple(p is not None for p in python)
+        with kernels.python_functions(*python):  # numpy models are called back from the compiled loop
+            x, u, costs, status, step = kernels.affine_rollouts(*compiled, *arrays, python=flags)
+        if status != 0:
+            name = ("dynamics f(x, u)", "cost features h(x, u)", "terminal features h_T(x)")[status - 1]
+            raise ValueError(f"the {name} returned an array of the wrong shape at time step {step} (or raised "
+                             f"inside numba)")
+        return x, u, costs
 
     def controller(t: int, x: np.ndarray) -> np.ndarray:
         u = ubar[t] + alphas[:, None] * k[t] + (x - xbar[t]) @ K[t].T

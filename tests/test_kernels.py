@@ -11,6 +11,7 @@ import i2c_fg as i2c
 from i2c_fg import kernels
 from i2c_fg.estep import _compiled_plan, _evaluate, _forward_steps, estep, forward
 from i2c_fg.graph import ControlGraph
+from i2c_fg.rollout import affine_rollouts
 from i2c_fg.tasks import pendulum
 
 from conftest import to_graph  # noqa: E402
@@ -210,3 +211,76 @@ def test_a_failing_python_model_inside_the_compiled_sweep_raises_as_it_would_in_
     np.testing.assert_allclose(forward(graph, i2c.Cubature()).filtered_mean,
                                _evaluate(_forward_steps(graph, i2c.Cubature(), True)).filtered_mean,
                                rtol=0, atol=ROUND_OFF)
+
+
+def test_an_interrupt_at_any_point_of_a_called_back_sweep_comes_out_as_keyboard_interrupt():
+    """A signal handler's exception can arrive at any bytecode of the Python call-back frame: it must come
+    out of the compiled call as that exception (or the sweep finishes and is right), never crash the
+    process or be lost into wrong numbers."""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    def f(x, u):  # plain numpy (a numba function called from Python has its own interrupt handling)
+        acc = 1.5 * 9.81 * np.sin(x[:, 0]) - 0.05 * x[:, 1] + 3.0 * np.clip(u[:, 0], -2.0, 2.0)
+        v = x[:, 1] + 0.05 * acc
+        return np.stack([x[:, 0] + 0.05 * v, v], axis=1)
+
+    def h(x, u):
+        return np.stack([np.sin(x[:, 0]), np.cos(x[:, 0]), x[:, 1], u[:, 0]], axis=1)
+
+    task = pendulum.make(horizon=400)
+    slow = python_pendulum_graph(0)  # a horizon-30 graph; a longer one below
+    dyn = i2c.FunctionDynamics(f, 2, 1, noise_cov=task.dynamics.noise_cov)
+    c = task.cost
+    cost = i2c.QuadraticCost(c.target, c.weight, h=h, terminal_target=c.terminal_target,
+                             terminal_weight=c.terminal_weight, terminal_h=lambda x: h(x, np.zeros((len(x), 1)))[:, :3])
+    long_task = i2c.Task(dyn, cost, task.x0, task.horizon, action_limits=task.action_limits)
+    graph = ControlGraph.from_task(long_task, i2c.I2C(long_task).prior, alpha=0.5)
+    reference = forward(graph, i2c.Cubature()).filtered_mean
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    outcomes = set()
+    try:
+        for delay in np.linspace(1e-4, 4e-3, 25):
+            signal.setitimer(signal.ITIMER_REAL, delay)
+            try:
+                result = forward(graph, i2c.Cubature()).filtered_mean
+                outcomes.add("finished")
+                np.testing.assert_array_equal(result, reference)
+            except KeyboardInterrupt:
+                outcomes.add("interrupted")
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+    assert "interrupted" in outcomes
+    assert forward(slow, i2c.Cubature()).filtered_mean.shape == (30, 3)  # the block is left clean
+
+
+def test_a_numba_model_of_the_wrong_shape_is_reported_not_read_past():
+    import numba as nb
+
+    @nb.njit(cache=False)
+    def one_row(x, u):  # passes the Task's probe (a batch of one), wrong for the sweep's points
+        return x[:1].copy()
+
+    graph = random_pendulum_graph(0)
+    object.__setattr__(graph.dynamics, "compiled", kernels.as_stage_function(one_row))
+    with pytest.raises(i2c.NumericalError, match="dynamics factor: function returned an array of the wrong shape") \
+            as caught:
+        forward(graph, i2c.Cubature())
+    assert caught.value.time_step == 0
+    task = pendulum.make(horizon=20)
+    dyn = i2c.FunctionDynamics(one_row, 2, 1, noise_cov=task.dynamics.noise_cov)
+    task = i2c.Task(dyn, task.cost, task.x0, task.horizon, action_limits=task.action_limits)
+    with pytest.raises(ValueError, match="dynamics f\\(x, u\\) returned an array of the wrong shape at time step 0"):
+        affine_rollouts(task, np.zeros((20, 1)), np.zeros((20, 1, 2)), alphas=np.ones(3))
+
+
+def test_affine_rollouts_check_the_controller_against_the_task():
+    task = pendulum.make(horizon=20)
+    with pytest.raises(ValueError, match=r"K must have shape \[20, 1, 2\]"):
+        affine_rollouts(task, np.zeros((20, 1)), np.zeros((12, 1, 2)))
+    with pytest.raises(ValueError, match="horizon"):
+        i2c.converge.rollout_cost(task, i2c.LinearGaussianPolicy.open_loop(np.zeros(1), np.eye(1), 12, 2))
