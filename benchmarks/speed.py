@@ -3,7 +3,7 @@
 For each task (pendulum T = 100, cart-pole T = 500, double cart-pole T = 250, quadcopter T = 100) and
 backend: the median
 wall time of an EM iteration (the solver's own history) with the task's dynamics and cost features as
-plain batched numpy callables (the user's case: the sweep steps in Python around them) and with the
+plain batched numpy callables (the user's case: the compiled sweep calls them back) and with the
 compiled (numba) model functions (the whole sweep compiled); the dynamics floor, T calls of the numpy
 f on the backend's points; and their ratio. Beside them, as the recorded reference, the research
 code's figures (the authors' public code JoeMWatson/input-inference-for-control, which is not part

@@ -258,7 +258,7 @@ class I2C:
     default 0; ``spread`` default :data:`~i2c_fg.multistart.SPREAD`). ``starts`` may instead be a
     sequence of control priors (Gaussians or LinearGaussianPolicy), the priors of starts 1.. .
     ``batched`` (default True) evaluates the user's functions once per step on the stacked points of all
-    starts (the same numbers as separate fits); False runs each start's E-step on its own.
+    starts (the same numbers as separate fits, to round-off); False runs each start's E-step on its own.
     """
 
     def __init__(self, task: Task, inference: str | object | None = None, alpha: float | None = None,

@@ -250,7 +250,7 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
 def answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception | None]]:
     """(answer, error) for each request of a round. Batched: plain E-steps on one backend and backward pass
     go through :func:`i2c_fg.estep.estep_batch` together, and rollouts of one Python-stepped task and
-    measure through :func:`rollout_costs` (the same numbers as one by one); the rest, and every request
+    measure through :func:`rollout_costs` (the same numbers as one by one, to round-off); the rest, and every request
     when not batched, are computed on their own."""
     out: list = [None] * len(requests)
     esteps: dict[tuple, list[int]] = {}

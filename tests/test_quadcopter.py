@@ -298,13 +298,14 @@ def test_i2c_plans_the_flip_from_the_hover_prior():
     assert hovering > 1500 and quad.evaluation_cost(x, u) < 60  # measured 47.2 after 100 iterations
 
 
-def test_the_compiled_dynamics_are_the_closed_form_bit_for_bit_and_the_task_sweeps_compiled():
+def test_the_compiled_dynamics_are_the_closed_form_and_the_task_sweeps_compiled():
     from i2c_fg.estep import _compiled_plan
 
     rng = np.random.default_rng(3)
     x = 3.0 * rng.standard_normal((500, 6))
     u = rng.uniform(-5.0, 35.0, (500, 2))  # beyond both thrust limits too
-    np.testing.assert_array_equal(P.compiled_step()(x, u), P.step(x, u))
+    # the same arithmetic; numba's and numpy's sin / cos may differ in the last bit on some CPUs (SVML)
+    np.testing.assert_allclose(P.compiled_step()(x, u), P.step(x, u), rtol=1e-14, atol=1e-14)
     task = quad.make(horizon=10)
     solver = i2c.I2C(task)
     assert _compiled_plan(solver.graph, solver.backend) is not None
