@@ -1186,7 +1186,7 @@ def python_functions(f=None, h=None, h_T=None):
     # TypeError): they are delivered when the block ends, and raise there.
     held = set()
     if threading.current_thread() is threading.main_thread():
-        held = {s for s in signal.valid_signals() if callable(_handler(s))}
+        held = {s for s in _HANDLED if callable(signal.getsignal(s))}
     mask = signal.pthread_sigmask(signal.SIG_BLOCK, held) if held else None
     try:
         yield
@@ -1196,11 +1196,9 @@ def python_functions(f=None, h=None, h_T=None):
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
-def _handler(signum):
-    try:
-        return signal.getsignal(signum)
-    except (ValueError, OSError):
-        return None
+#: The signals a Python program may handle (Ctrl-C, termination, timers, user signals).
+_HANDLED = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGALRM", "SIGVTALRM", "SIGPROF",
+                                                    "SIGUSR1", "SIGUSR2") if hasattr(signal, name))
 
 
 def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
