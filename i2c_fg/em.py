@@ -50,7 +50,7 @@ from .estep import SMOOTHERS, Posterior, prior_marginals
 from .gaussian import Gaussian, NumericalError
 from .graph import ControlGraph, Linearization
 from .inference import resolve
-from .multistart import EStepRequest, RolloutRequest, Starts, drive, fit_starts, start_priors
+from .multistart import EStepRequest, FusedRequest, RolloutRequest, Starts, drive, fit_starts, start_priors
 from .policy import ExpertPolicy, LinearGaussianPolicy
 from .problem import Settings, Task
 
@@ -379,17 +379,18 @@ class I2C:
         except (NumericalError, np.linalg.LinAlgError) as error:
             raise _located(error, 0, None) from error
         prior = self.prior
-        for _ in range(iterations):
+        for n in range(iterations):
             if run.out_of_time():
                 break
-            alpha, prior = yield from run.iterate(prior, alpha, self.controller, self.alpha_update, "em")
+            ahead = n + 1 < iterations or refine > 0  # another iteration is expected to follow
+            alpha, prior = yield from run.iterate(prior, alpha, self.controller, self.alpha_update, "em", ahead)
             if tol is not None and run.rollout_change() <= tol:
                 break
         best_rollout, stalled = run.last_rollout(), 0
-        for _ in range(refine):
+        for n in range(refine):
             if run.out_of_time() or stalled >= REFINE_PATIENCE:
                 break
-            alpha, prior = yield from run.iterate(prior, alpha, "feedback", FixedAlpha(), "refine")
+            alpha, prior = yield from run.iterate(prior, alpha, "feedback", FixedAlpha(), "refine", n + 1 < refine)
             stalled = stalled + 1 if not run.last_rollout() < best_rollout * (1.0 - REFINE_TOL) else 0
             best_rollout = min(best_rollout, run.last_rollout())
         if polish and self.task.terminal_distribution is None and not run.out_of_time() and run.result is not None:
@@ -424,6 +425,7 @@ class _Run:
         self.records: list[tuple] = []
         self.phases: list[str] = []
         self.graph = solver.graph
+        self.ahead = None  # (prior, alpha, graph, E-step answer) computed ahead for the next iteration
         self.result = self.best = None
         self.covariance = self.task.terminal_distribution is not None
 
@@ -440,23 +442,40 @@ class _Run:
         previous, now = self.records[-2][6], self.records[-1][6]
         return abs(now - previous) / max(abs(previous), 1e-300)
 
-    def iterate(self, prior, alpha: float, controller: str, alpha_update, phase: str):
+    def iterate(self, prior, alpha: float, controller: str, alpha_update, phase: str, ahead: bool = False):
         """One E-step and M-step (the E-step and the rollout cost requested from the driver); returns the next
-        (alpha, prior)."""
+        (alpha, prior). ``ahead``: another iteration is expected, so its E-step is requested now with this
+        one's rollout cost (a :class:`~i2c_fg.multistart.FusedRequest`: the rollout rides along its forward
+        sweep) and kept for it; the same numbers as one after the other, and one E-step wasted when the fit
+        stops early instead."""
         solver, i = self.solver, len(self.records) + 1
         start = time.perf_counter()
         try:
             beta = solver.beta(i) if self.covariance else float("nan")
-            graph = self.graph.with_prior(prior, alpha)
-            if self.covariance:
-                graph = graph.with_beta(beta)
-            posterior, fwd = yield EStepRequest(graph, solver.backend, solver.smoother, self.covariance)
+            computed, self.ahead = self.ahead, None
+            if computed is not None and computed[0] is prior and computed[1] == alpha:
+                graph, answer = computed[2], computed[3]
+                if isinstance(answer, Exception):  # this iteration's E-step failed when it was computed ahead
+                    raise answer
+                posterior, fwd = answer
+            else:
+                graph = self.graph.with_prior(prior, alpha)
+                if self.covariance:
+                    graph = graph.with_beta(beta)
+                posterior, fwd = yield EStepRequest(graph, solver.backend, solver.smoother, self.covariance)
             if not np.isfinite(posterior.total_cost):
                 raise NumericalError("non-finite expected cost in the posterior")
             new_alpha = alpha_update.update(alpha, posterior)
             new_prior = CONTROLLERS[controller](posterior, prior)
             kl = terminal_kl(self.task, posterior.policy(), solver.backend) if self.covariance else float("nan")
-            achieved = yield RolloutRequest(self.task, posterior.policy(), _rollout_cost)
+            monitor = RolloutRequest(self.task, posterior.policy(), _rollout_cost)
+            if ahead and not self.covariance:
+                following = graph.with_prior(new_prior, new_alpha)
+                answer, achieved = yield FusedRequest(EStepRequest(following, solver.backend, solver.smoother),
+                                                      monitor)
+                self.ahead = (new_prior, new_alpha, following, answer)
+            else:
+                achieved = yield monitor
         except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
             raise _located(error, i, self.best) from error
         self._record(i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved,

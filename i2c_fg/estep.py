@@ -132,7 +132,9 @@ class Forward(NamedTuple):
     filtered_mean/filtered_cov: tau_t after the measurements at t;
     predicted_mean/predicted_cov: x_t before them [T+1, dx], [T+1, dx, dx];
     cross: Cov(x_{t+1}, tau_t) [T, dx, d];
-    terminal_mean/terminal_cov: x_T after the measurements at T; log_likelihood; linearization.
+    terminal_mean/terminal_cov: x_T after the measurements at T; log_likelihood; linearization;
+    rollout: (states [T+1, dx], commanded actions [T, du]) of the noise-free rollout that rode along the
+    compiled sweep's calls of f (:func:`forward`'s ``rollout``), None when none did.
     """
 
     prior_mean: np.ndarray
@@ -146,6 +148,7 @@ class Forward(NamedTuple):
     terminal_cov: np.ndarray
     log_likelihood: float
     linearization: Linearization
+    rollout: tuple | None = None
 
 
 # --- the typed steps (compiled: i2c_fg.kernels; the sweeps below call them) -----------------------
@@ -178,9 +181,12 @@ def _not_pd(what: str, M: np.ndarray, t: int) -> NumericalError:
 
 # --- the forward sweep ----------------------------------------------------------------------------
 
-def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forward:
+def forward(graph: ControlGraph, backend=None, condition: bool = True, rollout=None) -> Forward:
     """The forward sweep (module docstring). ``condition=False`` skips the measurements, giving the
-    prior (simulated) beliefs of the control prior.
+    prior (simulated) beliefs of the control prior. rollout: (x0 [dx], K [T, du, dx], k [T, du]) of a linear
+    controller u_t = K_t x_t + k_t whose noise-free rollout rides along a compiled sweep with a dynamics
+    function, one more row in each call of f (``Forward.rollout``; None when the sweep is not such a one:
+    the caller rolls out on its own). EM monitors its controllers this way, at no extra calls of f.
 
     Graphs of the standard shape (initial, control, stage and terminal cost, dynamics) with a point-set
     backend sweep in one compiled call (:func:`i2c_fg.kernels.run_forward_sweep`): numba model functions
@@ -197,7 +203,7 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True) -> Forwar
     with np.errstate(over="ignore", invalid="ignore"):
         plan = _compiled_plan(graph, backend)
         if plan is not None:
-            return _compiled_forward(graph, plan, condition, backend)
+            return _compiled_forward(graph, plan, condition, backend, rollout)
         return _evaluate(_forward_steps(graph, backend, condition))
 
 
@@ -459,7 +465,7 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
                  models if any(m is not None for m in models) else None)
 
 
-def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend) -> Forward:
+def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend, rollout=None) -> Forward:
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     alpha = graph.alpha
     control = _control_arrays(graph.factors[plan.control])
@@ -483,20 +489,25 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend
     arguments = (m0, P0, Q, F, c, low, high, *control, E, y_star, E_T, y_T, float(alpha), *plan.rule_tau,
                  *plan.rule_x, bool(condition))
     names = ("dynamics", "cost", "terminal cost")
+    if rollout is not None:
+        rollout = kernels.contiguous(*rollout)
+        if (rollout[0].shape, rollout[1].shape, rollout[2].shape) != ((dx,), (T, du, dx), (T, du)):
+            raise ValueError(f"rollout must be (x0 [{dx}], K [{T}, {du}, {dx}], k [{T}, {du}]), got shapes "
+                             f"{[list(a.shape) for a in rollout]}")
     if plan.python is None:
-        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments)
+        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, rollout=rollout)
     else:
         python = tuple(m is not None for m in plan.python)
         try:
             with kernels.python_functions(*plan.python):
-                out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, python=python)
+                out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, python=python, rollout=rollout)
         except kernels.ShapeError as error:
             raise NumericalError(f"{names[error.slot]} factor: function returned shape {list(error.shape)} for "
                                  f"{error.expected[0]} points, expected {list(error.expected)}",
                                  time_step=error.t) from None
         if out[3] == 5:  # a belief the compiled sweep cannot factor: the Python-stepped sweep takes eigen-roots
             return _evaluate(_forward_steps(graph, backend, condition))
-    messages, rec, log_lik, status, step = out
+    messages, rec, (x_r, u_r), log_lik, status, step = out
     if status != 0:
         raise _sweep_failure(status, step, T)
     prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C = messages
@@ -522,7 +533,7 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend
     else:
         log_lik = float("nan")
     return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C,
-                   float(log_lik), lin)
+                   float(log_lik), lin, (x_r, u_r) if x_r.shape[0] else None)
 
 
 _SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
@@ -696,15 +707,17 @@ def gtsam_marginals(graph: ControlGraph, lin: Linearization) -> Smoothed:
 
 # --- one E-step -----------------------------------------------------------------------------------
 
-def estep(graph: ControlGraph, backend=None, smoother: str = "information") -> tuple[Posterior, Forward]:
+def estep(graph: ControlGraph, backend=None, smoother: str = "information",
+          rollout=None) -> tuple[Posterior, Forward]:
     """One E-step: forward sweep, then the backward pass ``smoother`` ("information", "rts" or "gtsam").
 
-    backend: the moment-matching backend for nonlinear factors (unused when all are affine).
+    backend: the moment-matching backend for nonlinear factors (unused when all are affine); rollout: a
+    controller whose noise-free rollout rides along the forward sweep (:func:`forward`).
     Returns the posterior and the forward messages (with the linearisation).
     """
     if smoother not in SMOOTHERS:
         raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
-    return _backward(graph, backend, smoother, forward(graph, backend))
+    return _backward(graph, backend, smoother, forward(graph, backend, rollout=rollout))
 
 
 def _backward(graph: ControlGraph, backend, smoother: str, fwd: Forward) -> tuple[Posterior, Forward]:

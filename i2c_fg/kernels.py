@@ -744,6 +744,7 @@ def _no_state_function(x):
 def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                    expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                    E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
+                   roll, x_r0, K_r, k_r,
                    dyn_affine, stage_affine, term_affine, py_f, py_h, py_h_T):
     """The forward sweep of :func:`i2c_fg.estep.forward` for the standard graph: x_0's prior; the control
     prior (expert mixture when ``expert``, else the affine (Kc, kc, Sc)); the stage cost
@@ -752,9 +753,15 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     y*_T = E_T h_T(x_T) (E_T x_T when ``term_affine``; skipped without rows). xi, w_m, w_c: the backend's
     rule in d = dx + du; xi_x, w_m_x, w_c_x: in dx (terminal cost).
 
+    ``roll`` (with a function f): the noise-free rollout of the controller u_t = K_r[t] x_t + k_r[t] from x_r0
+    rides along, one more row in every call of f (x_{t+1} = f(x_t, clip(u_t, low, high))): its states
+    [T+1, dx] and commanded actions [T, du] come back after the linearisation (empty without ``roll``; from
+    a non-finite state on, NaN and no more rows: a rollout that overflows is the caller's to judge, not a
+    failure of the sweep).
+
     Returns the Forward fields, the linearisation (the control prior's forms; the statistical
     linearisations (H, b, Omega) of the stage, dynamics and terminal factors at their beliefs), the
-    log-likelihood of the innovations and (status, time step):
+    rollout (states, actions), the log-likelihood of the innovations and (status, time step):
     status 0 fine, 1 non-finite dynamics output, 2 non-finite cost output, 3 lost definiteness of a cost
     innovation covariance, 4 of the predicted state covariance, 5 of a belief covariance, 6 and 7: the
     cost innovation or predicted state covariance became non-finite, 8 and 9: a cost or the dynamics
@@ -785,6 +792,12 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     tm_H = np.empty((1, rT, dx))
     tm_b = np.empty((1, rT))
     tm_O = np.empty((1, rT, rT))
+    roll = roll and not dyn_affine
+    x_r = np.full((T + 1 if roll else 0, dx), np.nan)
+    u_r = np.full((T if roll else 0, du), np.nan)
+    if roll:
+        x_r[0] = x_r0
+    riding = roll  # until the rollout's state is no longer finite (the rest stays NaN)
     noise_y = np.eye(r) / alpha
     zero_r = np.zeros(r)
     zero_rr = np.zeros((r, r))
@@ -833,14 +846,28 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             if info != 0:
                 return _failed(5, t)
             X = points_from_root(mu, Lc, xi)
-            U = np.ascontiguousarray(X[:, dx:])
-            for i in range(U.shape[0]):
+            n = X.shape[0]
+            rows = n + 1 if riding else n
+            Xx = np.empty((rows, dx))
+            U = np.empty((rows, du))
+            Xx[:n] = X[:, :dx]
+            U[:n] = X[:, dx:]
+            if riding:  # the rollout's row: its state and commanded action
+                Xx[n] = x_r[t]
+                u_r[t] = mv(K_r[t], x_r[t]) + k_r[t]
+                U[n] = u_r[t]
+            for i in range(rows):
                 for j in range(du):
                     U[i, j] = min(max(U[i, j], low[j]), high[j])
-            Y = _stage(f, py_f, 0, t, np.ascontiguousarray(X[:, :dx]), U)
-            if not _shape_ok(Y, X.shape[0], dx):
+            Y = _stage(f, py_f, 0, t, Xx, U)
+            if not _shape_ok(Y, rows, dx):
                 return _failed(9, t)
-            mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
+            if riding:
+                x_r[t + 1] = Y[n]
+                for j in range(dx):
+                    if not math.isfinite(Y[n, j]):
+                        riding = False
+            mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)  # the first n rows: the points'
             if not finite:
                 return _failed(1, t)
             dyn_H[t], dyn_b[t], dyn_O[t] = linear_form(Lc, mu, mu_y, S_y, C_vy)
@@ -872,7 +899,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
         log_lik += innovation_log_density(v, L)
     return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C),
             (lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O),
-            log_lik, 0, 0)
+            (x_r, u_r), log_lik, 0, 0)
 
 
 @_jit
@@ -880,8 +907,8 @@ def _failed(status, t):
     e1 = np.empty((0,))
     e2 = np.empty((0, 0))
     e3 = np.empty((0, 0, 0))
-    return ((e2, e3, e2, e3, e2, e3, e3, e1, e2), (e3, e2, e3, e3, e2, e3, e3, e2, e3, e3, e2, e3), 0.0,
-            status, t)
+    return ((e2, e3, e2, e3, e2, e3, e3, e1, e2), (e3, e2, e3, e3, e2, e3, e3, e2, e3, e3, e2, e3), (e2, e2),
+            0.0, status, t)
 
 
 @_jit
@@ -899,11 +926,13 @@ def _identity_state(x):
     return x.copy()
 
 
-def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T, py_f, py_h, py_h_T):
+def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T, stage_costs, py_f,
+                     py_h, py_h_T):
     """Noise-free rollouts of the affine controllers u_t = ubar_t + a k_t + K_t (x_t - xbar_t), one per step
     size a in ``alphas`` (commanded actions clipped to [low, high] when ``clip``), from x0 through
     f(x, clip(u, low, high)), in one f call per time step for all of them, with their costs
-    sum_t (z*_t - h(x_t, u_t))^T Theta_t (...) + the terminal term (z_T: [0] without one); Z [T, dz],
+    sum_t (z*_t - h(x_t, u_t))^T Theta_t (...) (only when ``stage_costs``: else the caller sums them from the
+    trajectories, one call of a Python h on all steps) + the terminal term (z_T: [0] without one); Z [T, dz],
     W [T, dz, dz] (:meth:`i2c_fg.problem.Task.trajectory_cost`); py_*: call the :func:`python_functions`
     block's Python function instead. Returns (x [n, T+1, dx], u [n, T, du], costs [n], status, time step):
     status 0 fine, 1 f, 2 h, 3 h_T returned an array of the wrong shape."""
@@ -930,16 +959,17 @@ def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z
                 u[a, i] = s
                 applied[a, i] = min(max(s, low[i]), high[i])
         us[:, t] = u
-        z = _stage(h, py_h, 1, t, x, u)
-        if not _shape_ok(z, n, dz):
-            return xs, us, costs, 2, t
-        for a in range(n):
-            c = 0.0
-            for p in range(dz):
-                e = Z[t, p] - z[a, p]
-                for q in range(dz):
-                    c += e * W[t, p, q] * (Z[t, q] - z[a, q])
-            costs[a] += c
+        if stage_costs:
+            z = _stage(h, py_h, 1, t, x, u)
+            if not _shape_ok(z, n, dz):
+                return xs, us, costs, 2, t
+            for a in range(n):
+                c = 0.0
+                for p in range(dz):
+                    e = Z[t, p] - z[a, p]
+                    for q in range(dz):
+                        c += e * W[t, p, q] * (Z[t, q] - z[a, q])
+                costs[a] += c
         x = _stage(f, py_f, 0, t, x, applied)
         if not _shape_ok(x, n, dx):
             return xs, us, costs, 1, t
@@ -964,21 +994,23 @@ def _compiled_affine_rollouts():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
     f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
     b, i = types.boolean, types.int64
-    signature = types.Tuple((a3, a3, a1, i, i))(f, f, g, a1, a2, a2, a3, a2, a1, a1, a1, b, a2, a3, a1, a2, b, b, b)
+    signature = types.Tuple((a3, a3, a1, i, i))(f, f, g, a1, a2, a2, a3, a2, a1, a1, a1, b, a2, a3, a1, a2, b, b, b,
+                                                b)
     return nb.njit(signature, cache=True)(_affine_rollouts)
 
 
 def affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T,
-                    python=(False, False, False)):
+                    python=(False, False, False), stage_costs=True):
     """Run the compiled :func:`_affine_rollouts`; f, h, h_T are compiled model functions, h (h_T) None for
-    z = [x; u] (z_T = x), or called back from the :func:`python_functions` block where ``python`` says so."""
+    z = [x; u] (z_T = x), or called back from the :func:`python_functions` block where ``python`` says so;
+    ``stage_costs`` False: the stage costs are left out (zero) for the caller to sum."""
     py_f, py_h, py_h_T = (bool(p) for p in python)
     none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
     f = none_stage if py_f else f
     h = none_stage if py_h else as_stage_function(_stack_features) if h is None else h
     h_T = none_state if py_h_T else as_state_function(_identity_state) if h_T is None else h_T
     return _compiled_affine_rollouts()(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, bool(clip), Z, W, z_T,
-                                       W_T, py_f, py_h, py_h_T)
+                                       W_T, bool(stage_costs), py_f, py_h, py_h_T)
 
 
 def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python):
@@ -1048,6 +1080,7 @@ def _sweep_signature():
     return (f, f, g, a1, a2, a3, a3, a2, a1, a1,
             b, a3, a2, a3, a2, a3, a2, a3,
             a3, a2, a2, a1, x, a2, a1, a1, a2, a1, a1, b,
+            b, a1, a3, a2,
             b, b, b, b, b, b)
 
 
@@ -1203,14 +1236,18 @@ _HANDLED = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP
 
 def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                       E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
-                      python=(False, False, False)):
+                      python=(False, False, False), rollout=None):
     """Run the compiled sweep; f, h, h_T are compiled model functions, or None for an affine (or absent)
     family or one whose ``python`` flag is set (called back from the :func:`python_functions` block; see
-    :func:`_forward_sweep` for the arguments and results)."""
+    :func:`_forward_sweep` for the arguments and results); rollout: (x_r0, K_r, k_r) of the controller
+    whose noise-free rollout rides along, or None."""
     none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
     py_f, py_h, py_h_T = (bool(p) for p in python)
+    roll = rollout is not None
+    dx, du = Q.shape[1], kc.shape[1]
+    x_r0, K_r, k_r = (np.zeros(dx), np.zeros((0, du, dx)), np.zeros((0, du))) if rollout is None else rollout
     return _compiled_sweep()(
         none_stage if f is None else f, none_stage if h is None else h, none_state if h_T is None else h_T,
         m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T,
-        alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
+        alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition, roll, x_r0, K_r, k_r,
         f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T)

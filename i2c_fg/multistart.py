@@ -13,7 +13,8 @@ ordinary fit (start 0) wins unless another start is strictly better.
 
 Each start's fit is a coroutine (``I2C._phases``) that yields every E-step it needs as an
 :class:`EStepRequest` and every noise-free rollout cost of its posterior controller (the monitor) as a
-:class:`RolloutRequest`. :func:`drive` answers one coroutine's requests in turn (that is the ordinary
+:class:`RolloutRequest`, or the two as one :class:`FusedRequest` when another iteration follows (the
+rollout rides along the next E-step's forward sweep). :func:`drive` answers one coroutine's requests in turn (that is the ordinary
 fit); :func:`fit_starts` advances all B coroutines to their next request, answers the round's requests
 together, and repeats until every start has returned or failed. Answering a round together is where the
 starts are batched, for models that step in Python (the user's numpy functions; a numba model already
@@ -40,7 +41,7 @@ from .gaussian import NumericalError
 from .graph import ControlGraph
 from .policy import LinearGaussianPolicy
 from .problem import Task
-from .rollout import is_compiled, rollout
+from .rollout import is_compiled, rollout, summed_costs
 
 #: The default scale of the perturbation of starts 1.. (in prior standard deviations; see the module
 #: docstring). Measured on the double cart-pole (``benchmarks/multistart.py``).
@@ -73,6 +74,31 @@ class RolloutRequest(NamedTuple):
 
     def compute(self) -> float:
         return self.measure(self.task, self.policy)
+
+
+class FusedRequest(NamedTuple):
+    """The next iteration's E-step and this iteration's monitor in one forward sweep: where the sweep runs
+    compiled with a dynamics function, the rollout of ``rollout.policy`` rides along it (one more row in each
+    call of f, :func:`i2c_fg.estep.forward`), so the monitor costs no calls of f of its own; elsewhere the
+    two are computed one after the other. The answer is (the E-step's (posterior, forward messages), or
+    the exception it raised: it belongs to the next iteration; the rollout cost, as ``rollout.compute()``
+    gives it, to round-off: non-finite is inf)."""
+
+    estep: EStepRequest
+    rollout: RolloutRequest
+
+    def compute(self):
+        request, policy, task = self.estep, self.rollout.policy, self.rollout.task
+        try:
+            answer = estep(request.graph, request.backend, request.smoother, rollout=(task.x0.mean, policy.K, policy.k))
+        except Exception as error:  # the next iteration's failure: it raises it there
+            return error, self.rollout.compute()
+        trajectory = answer[1].rollout
+        if trajectory is None:
+            return answer, self.rollout.compute()
+        with np.errstate(over="ignore", invalid="ignore"):
+            cost = float(summed_costs(task, trajectory[0][None], trajectory[1][None])[0])
+        return answer, cost if np.isfinite(cost) else float("inf")
 
 
 class Starts(NamedTuple):
@@ -159,7 +185,7 @@ def _generator(seed) -> np.random.Generator:
 # --- driving the fit coroutines ---------------------------------------------------------------------
 
 #: A fit coroutine (``I2C._phases``): yields requests, is sent their answers, returns an I2CResult or None.
-Run = Generator[EStepRequest | RolloutRequest, Any, Any]
+Run = Generator[EStepRequest | RolloutRequest | FusedRequest, Any, Any]
 
 
 def drive(run: Run):
@@ -192,7 +218,7 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
     B = len(runs)
     results: list = [None] * B
     errors: list[NumericalError | None] = [None] * B
-    pending: dict[int, EStepRequest | RolloutRequest] = {}
+    pending: dict[int, EStepRequest | RolloutRequest | FusedRequest] = {}
 
     def advance(b: int, answer=None, error: Exception | None = None, first: bool = False) -> None:
         run = runs[b]
@@ -219,7 +245,7 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
         started = time.perf_counter()
         live = sorted(pending)
         requests = [pending.pop(b) for b in live]
-        estep_round = any(isinstance(r, EStepRequest) for r in requests)
+        estep_round = any(isinstance(r, (EStepRequest, FusedRequest)) for r in requests)
         for b, (answer, error) in zip(live, answer_round(requests, batched)):
             advance(b, answer, error)
         if estep_round or not times:  # an iteration starts with the E-steps (its rollouts follow)
@@ -250,8 +276,32 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
 def answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception | None]]:
     """(answer, error) for each request of a round. Batched: plain E-steps on one backend and backward pass
     go through :func:`i2c_fg.estep.estep_batch` together, and rollouts of one Python-stepped task and
-    measure through :func:`rollout_costs` (the same numbers as one by one, to round-off); the rest, and every request
-    when not batched, are computed on their own."""
+    measure through :func:`rollout_costs` (the same numbers as one by one, to round-off); fused requests of
+    a Python-stepped task are split into the two when more than one shares a backend and backward pass; the
+    rest, and every request when not batched, are computed on their own."""
+    fused: dict[tuple, list[int]] = {}
+    for j, request in enumerate(requests):
+        if batched and isinstance(request, FusedRequest) and not is_compiled(request.rollout.task):
+            fused.setdefault((id(request.estep.backend), request.estep.smoother), []).append(j)
+    split = [j for members in fused.values() if len(members) > 1 for j in members]
+    if not split:
+        return _answer_round(requests, batched)
+    flat = [r for j, r in enumerate(requests) if j not in split]
+    flat += [requests[j].estep for j in split] + [requests[j].rollout for j in split]
+    answers = _answer_round(flat, batched)
+    out, rest, n = [], iter(answers[:len(flat) - 2 * len(split)]), len(split)
+    halves = dict(zip(split, zip(answers[len(flat) - 2 * n:len(flat) - n], answers[len(flat) - n:])))
+    for j in range(len(requests)):
+        if j not in halves:
+            out.append(next(rest))
+            continue
+        (estep_answer, estep_error), (cost, error) = halves[j]
+        out.append((None, error) if error is not None
+                   else ((estep_answer if estep_error is None else estep_error, cost), None))
+    return out
+
+
+def _answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception | None]]:
     out: list = [None] * len(requests)
     esteps: dict[tuple, list[int]] = {}
     rollouts: dict[tuple, list[int]] = {}

@@ -226,12 +226,16 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
                     kernels.as_stage_function(h) if h is not None and python[1] is None else None,
                     kernels.as_state_function(h_T) if h_T is not None and python[2] is None else None)
         flags = tuple(p is not None for p in python)
+        # a Python h is called once on every step's states after the loop, not once per step inside it
         with kernels.python_functions(*python):  # numpy models are called back from the compiled loop
-            x, u, costs, status, step = kernels.affine_rollouts(*compiled, *arrays, python=flags)
+            x, u, costs, status, step = kernels.affine_rollouts(*compiled, *arrays, python=flags,
+                                                                stage_costs=not flags[1])
         if status != 0:
             name = ("dynamics f(x, u)", "cost features h(x, u)", "terminal features h_T(x)")[status - 1]
             raise ValueError(f"the {name} returned an array of the wrong shape at time step {step} (or raised "
                              f"inside numba)")
+        if flags[1]:
+            costs = costs + _stage_costs(cost, x[:, :T], u, Z, W)
         return x, u, costs
 
     def controller(t: int, x: np.ndarray) -> np.ndarray:
@@ -240,6 +244,36 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
 
     x, u = rollout(task, controller, np.repeat(task.x0.mean[None], alphas.size, axis=0))
     return x, u, task.trajectory_cost(x, u).sum(axis=-1)
+
+
+def summed_costs(task, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The total cost sum_t C_t(x_t, u_t) + C_T(x_T) of trajectories x [n, T+1, dx], u [n, T, du]: [n], by one
+    call of the cost features on all n T steps and one of the terminal features (:meth:`Task.trajectory_cost`
+    calls them once per step)."""
+    cost, T = task.cost, task.horizon
+    Z, W = cost.targets(T)
+    total = _stage_costs(cost, x[:, :T], u, Z, W)
+    if cost.has_terminal:
+        z = _features(cost.terminal_features, (x[:, T],), cost.terminal_target.shape[0], "terminal features h_T(x)")
+        e = cost.terminal_target - z
+        total = total + np.einsum("np,pq,nq->n", e, cost.terminal_weight, e)
+    return total
+
+
+def _stage_costs(cost, x: np.ndarray, u: np.ndarray, Z: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """sum_t (z*_t - h(x_t, u_t))^T Theta_t (...) for x [n, T, dx], u [n, T, du], by one call of h on all n T rows."""
+    n, T, dx = x.shape
+    z = _features(cost.features, (x.reshape(n * T, dx), u.reshape(n * T, -1)), Z.shape[1], "cost features h(x, u)")
+    e = Z - z.reshape(n, T, -1)
+    return np.einsum("ntp,tpq,ntq->n", e, W, e)
+
+
+def _features(h, args, width: int, name: str) -> np.ndarray:
+    z = np.asarray(h(*args), dtype=np.float64)
+    if z.shape != (args[0].shape[0], width):
+        raise ValueError(f"the {name} returned shape {list(z.shape)} for {args[0].shape[0]} states, expected "
+                         f"{[args[0].shape[0], width]}")
+    return z
 
 
 def is_compiled(task) -> bool:

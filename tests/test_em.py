@@ -122,9 +122,9 @@ def _exploding_task(bad_iteration_calls: int):
 
 
 def test_non_finite_dynamics_are_reported_with_iteration_and_time_step_and_best_result_kept():
-    # the Task probe is call 1; each iteration then makes 20 calls (10 in the E-step, 10 in the rollout of
-    # its controller): fail in the third iteration's E-step, at step 3
-    task, calls = _exploding_task(bad_iteration_calls=1 + 2 * 20 + 3)
+    # the Task probe is call 1; each iteration's E-step then makes 10 calls (the rollout of the previous
+    # iteration's controller rides along them, one more row): fail in the third iteration's E-step, at step 3
+    task, calls = _exploding_task(bad_iteration_calls=1 + 2 * 10 + 3)
     solver = i2c.I2C(task, inference="cubature", alpha=1.0, alpha_update="fixed")
     with pytest.raises(i2c.NumericalError) as info:
         solver.fit(iterations=5)
@@ -165,3 +165,30 @@ def test_linear_task_with_noise_recommends_a_plan_that_predicts_the_rollouts():
     assert result.posterior.total_cost == pytest.approx(median, rel=0.05)
     with pytest.warns(RuntimeWarning, match="risk"):
         i2c.I2C(task, stochastic=True).fit()
+
+
+@pytest.mark.parametrize("refine", [0, 2])
+def test_each_iteration_calls_f_once_per_step_and_records_its_own_controllers_rollout_cost(refine):
+    """The monitor rides along the next iteration's sweep: T calls of f per iteration (the last controller
+    rolled out on its own), and every recorded rollout cost is that of the iteration's own controller."""
+    from i2c_fg.converge import rollout_cost
+    from i2c_fg.tasks import pendulum
+
+    base = pendulum.make(horizon=40)
+    calls = {"n": 0}
+
+    def f(x, u):
+        calls["n"] += 1
+        return pendulum.dynamics(x, u)
+
+    dyn = i2c.FunctionDynamics(f, 2, 1, noise_cov=base.dynamics.noise_cov)
+    task = i2c.Task(dyn, base.cost, base.x0, base.horizon, action_limits=base.action_limits)
+    policies = []
+    solver = i2c.I2C(task, inference="cubature")
+    calls["n"] = 0
+    result = solver.fit(iterations=6, refine=refine, polish=0,
+                        callback=lambda i, posterior, alpha: policies.append(posterior.policy()))
+    n = result.history.iterations
+    assert n == 6 + refine and calls["n"] == (n + 1) * task.horizon
+    independent = [rollout_cost(base, policy) for policy in policies]  # the numba model, rolled out on its own
+    np.testing.assert_allclose(result.history.rollout_cost, independent, rtol=1e-12)

@@ -11,7 +11,7 @@ import i2c_fg as i2c
 from i2c_fg import kernels
 from i2c_fg.estep import _compiled_plan, _evaluate, _forward_steps, estep, forward
 from i2c_fg.graph import ControlGraph
-from i2c_fg.rollout import affine_rollouts
+from i2c_fg.rollout import affine_rollouts, summed_costs
 from i2c_fg.tasks import pendulum
 
 from conftest import to_graph  # noqa: E402
@@ -243,15 +243,16 @@ def test_an_interrupt_at_any_point_of_a_called_back_sweep_comes_out_as_keyboard_
     outcomes = set()
     try:
         for delay in np.linspace(1e-4, 4e-3, 25):
-            signal.setitimer(signal.ITIMER_REAL, delay)
-            try:
-                result = forward(graph, i2c.Cubature()).filtered_mean
-                outcomes.add("finished")
-                np.testing.assert_array_equal(result, reference)
+            try:  # the outer handler: the alarm may also land after the sweep, before it is disarmed
+                signal.setitimer(signal.ITIMER_REAL, delay)
+                try:
+                    result = forward(graph, i2c.Cubature()).filtered_mean
+                    outcomes.add("finished")
+                    np.testing.assert_array_equal(result, reference)
+                finally:
+                    signal.setitimer(signal.ITIMER_REAL, 0)
             except KeyboardInterrupt:
                 outcomes.add("interrupted")
-            finally:
-                signal.setitimer(signal.ITIMER_REAL, 0)
     finally:
         signal.signal(signal.SIGALRM, previous)
     assert "interrupted" in outcomes
@@ -284,3 +285,50 @@ def test_affine_rollouts_check_the_controller_against_the_task():
         affine_rollouts(task, np.zeros((20, 1)), np.zeros((12, 1, 2)))
     with pytest.raises(ValueError, match="horizon"):
         i2c.converge.rollout_cost(task, i2c.LinearGaussianPolicy.open_loop(np.zeros(1), np.eye(1), 12, 2))
+
+
+def pendulum_task(python: bool, f=None):
+    """The pendulum (T = 30) with its numba model functions, or (python) plain Python callables around them."""
+    task = pendulum.make(horizon=30)
+    if not python:
+        return task
+    dyn = i2c.FunctionDynamics(f or (lambda x, u: pendulum.dynamics(x, u)), 2, 1, noise_cov=task.dynamics.noise_cov)
+    c = task.cost
+    cost = i2c.QuadraticCost(c.target, c.weight, h=lambda x, u: pendulum.features(x, u),
+                             terminal_target=c.terminal_target, terminal_weight=c.terminal_weight,
+                             terminal_h=lambda x: pendulum.terminal_features(x))
+    return i2c.Task(dyn, cost, task.x0, task.horizon, action_limits=task.action_limits)
+
+
+@pytest.mark.parametrize("python", [False, True])
+def test_a_rollout_riding_along_the_compiled_sweep_equals_the_rollout_on_its_own(python):
+    task = pendulum_task(python)
+    rng = np.random.default_rng(3)
+    graph = ControlGraph.from_task(task, i2c.I2C(task).prior, alpha=0.7)
+    K, k = 3.0 * rng.standard_normal((30, 1, 2)), 2.0 * rng.standard_normal((30, 1))  # beyond the limits at times
+    riding = forward(graph, i2c.Cubature(), rollout=(task.x0.mean, K, k))
+    alone = forward(graph, i2c.Cubature())
+    assert alone.rollout is None
+    for name in ("filtered_mean", "filtered_cov", "predicted_mean", "predicted_cov", "terminal_mean",
+                 "terminal_cov", "cross", "log_likelihood"):  # the sweep itself is unchanged, bit for bit
+        np.testing.assert_array_equal(getattr(riding, name), getattr(alone, name))
+    x, u, cost = affine_rollouts(task, k, K)
+    assert np.abs(u).max() > pendulum.U_MAX  # the commanded actions were clipped on their way into f
+    np.testing.assert_allclose(riding.rollout[0], x[0], rtol=0, atol=ROUND_OFF)
+    np.testing.assert_allclose(riding.rollout[1], u[0], rtol=0, atol=ROUND_OFF)
+    np.testing.assert_allclose(summed_costs(task, *(a[None] for a in riding.rollout)), cost, rtol=ROUND_OFF)
+    np.testing.assert_allclose(cost, task.trajectory_cost(x[0], u[0]).sum(), rtol=ROUND_OFF)
+
+
+def test_a_rollout_that_overflows_leaves_the_sweep_alone():
+    task = pendulum_task(True)
+    graph = ControlGraph.from_task(task, i2c.I2C(task).prior, alpha=0.7)
+    K = np.zeros((30, 1, 2))
+    with np.errstate(over="ignore", invalid="ignore"):  # from x_0 = 1e308 the rollout overflows within steps
+        riding = forward(graph, i2c.Cubature(), rollout=(np.full(2, 1e308), K, np.zeros((30, 1))))
+    np.testing.assert_array_equal(riding.filtered_cov, forward(graph, i2c.Cubature()).filtered_cov)
+    finite = np.isfinite(riding.rollout[0]).all(axis=1)
+    first = int(np.argmin(finite))
+    assert 0 < first < 30 and np.isnan(riding.rollout[0][first + 1:]).all()  # no rows after the overflow
+    with pytest.raises(ValueError, match=r"rollout must be \(x0 \[2\], K \[30, 1, 2\]"):
+        forward(graph, i2c.Cubature(), rollout=(task.x0.mean, K[:3], np.zeros((30, 1))))
