@@ -13,13 +13,13 @@ ordinary fit (start 0) wins unless another start is strictly better.
 
 Each start's fit is a coroutine (``I2C._phases``) that yields every E-step it needs as an
 :class:`EStepRequest` and every noise-free rollout cost of its posterior controller (the monitor) as a
-:class:`RolloutRequest`, or the two as one :class:`FusedRequest` when another iteration follows (the
-rollout rides along the next E-step's forward sweep). :func:`drive` answers one coroutine's requests in turn (that is the ordinary
-fit); :func:`fit_starts` advances all B coroutines to their next request, answers the round's requests
-together, and repeats until every start has returned or failed. Answering a round together is where the
-starts are batched, for models that step in Python (the user's numpy functions; a numba model already
-sweeps and rolls out compiled, start by start): the forward sweeps run side by side, one call of each
-function per step on the stacked points of all starts (:func:`i2c_fg.estep.forward_batch`), and so do
+:class:`RolloutRequest`, or the two as one :class:`FusedRequest` when another iteration follows (the rollout
+rides along the next E-step's forward sweep). :func:`drive` answers one coroutine's requests in turn (that
+is the ordinary fit); :func:`fit_starts` advances all B coroutines to their next request, answers the
+round's requests together, and repeats until every start has returned or failed. Answering a round together
+is where the starts are batched, for models that step in Python (the user's numpy functions; a numba model
+already sweeps and rolls out compiled, start by start): the forward sweeps run side by side, one call of
+each function per step on the stacked points of all starts (:func:`i2c_fg.estep.forward_batch`), and so do
 the rollouts, one call of f per step on the B states. Both give the numbers of B separate fits (the
 functions are batched over rows). A start whose E-step or M-step fails numerically (NumericalError) is
 reported and dropped; the others go on.
