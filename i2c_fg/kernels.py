@@ -140,22 +140,41 @@ def dot(a, b):
 @_jit
 def cholesky(A):
     """Lower Cholesky factor of a symmetric A [n, n] (its lower triangle is read): (L, info)."""
+    L = np.zeros(A.shape)
+    return L, cholesky_into(A, L, 0)
+
+
+@_jit
+def cholesky_into(A, L, known):
+    """L L^T = A into L (lower; its strict upper triangle zeroed), reading A's lower triangle (A may be L):
+    info (0, or the failing leading minor). ``known``: L's leading [known, known] block already holds the
+    factor of A's (the predicted state's factor, reused for the belief over [x; u])."""
     n = A.shape[0]
-    L = np.zeros((n, n))
-    for j in range(n):
+    for j in range(known):  # the rows below the known block: L21 = A21 L11^-T
+        inv = 1.0 / L[j, j]
+        for i in range(known, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s * inv
+    for j in range(known, n):
         s = A[j, j]
         for k in range(j):
             s -= L[j, k] * L[j, k]
         if not s > 0.0:  # also catches NaN
-            return L, j + 1
+            return j + 1
         d = math.sqrt(s)
         L[j, j] = d
+        inv = 1.0 / d
         for i in range(j + 1, n):
             s = A[i, j]
             for k in range(j):
                 s -= L[i, k] * L[j, k]
-            L[i, j] = s / d
-    return L, 0
+            L[i, j] = s * inv
+    for i in range(n):
+        for j in range(i + 1, n):
+            L[i, j] = 0.0
+    return 0
 
 
 @_jit
@@ -300,18 +319,38 @@ def symmetrize(M):
 @_jit
 def condition_on_prior(m, P, K, k, Sigma):
     """tau = [x; u] from x ~ N(m, P), u = K x + k + N(0, Sigma): (mu [d], C [d, d])."""
-    dx, du = m.shape[0], k.shape[0]
-    d = dx + du
-    mu = np.empty(d)
-    C = np.empty((d, d))
-    KP = mm(K, P)
-    mu[:dx] = m
-    mu[dx:] = mv(K, m) + k
-    C[:dx, :dx] = P
-    C[dx:, :dx] = KP
-    C[:dx, dx:] = KP.T
-    C[dx:, dx:] = symmetrize(mmt(KP, K) + Sigma)
+    d = m.shape[0] + k.shape[0]
+    mu, C = np.empty(d), np.empty((d, d))
+    condition_on_prior_into(m, P, K, k, Sigma, mu, C)
     return mu, C
+
+
+@_jit
+def condition_on_prior_into(m, P, K, k, Sigma, mu, C):
+    """:func:`condition_on_prior` into mu [d], C [d, d]."""
+    dx, du = m.shape[0], k.shape[0]
+    for a in range(dx):
+        mu[a] = m[a]
+        for b in range(dx):
+            C[a, b] = P[a, b]
+    for i in range(du):
+        s = k[i]
+        for j in range(dx):
+            s += K[i, j] * m[j]
+        mu[dx + i] = s
+        for j in range(dx):  # (K P)_ij
+            s = 0.0
+            for l in range(dx):
+                s += K[i, l] * P[l, j]
+            C[dx + i, j] = s
+            C[j, dx + i] = s
+    for i in range(du):
+        for j in range(i + 1):  # K P K^T + Sigma, symmetric
+            s = 0.5 * (Sigma[i, j] + Sigma[j, i])
+            for l in range(dx):
+                s += C[dx + i, l] * K[j, l]
+            C[dx + i, dx + j] = s
+            C[dx + j, dx + i] = s
 
 
 @_jit
@@ -330,21 +369,29 @@ def sigma_points(m, P, xi):
     """Points m + L xi_i [n, d] with P = L L^T (Cholesky): (points, info); info > 0: P is not positive
     definite (the caller then takes an eigen-root)."""
     L, info = cholesky(P)
-    return points_from_root(m, L, xi), info
+    X = np.empty(xi.shape)
+    points_into(m, L, xi, X, True)
+    return X, info
 
 
 @_jit
 def points_from_root(m, L, xi):
     """m + L xi_i for unit points xi [n, d]: [n, d]."""
+    X = np.empty(xi.shape)
+    points_into(m, L, xi, X, False)
+    return X
+
+
+@_jit
+def points_into(m, L, xi, X, lower):
+    """m + L xi_i into X [n, d]; ``lower``: L is lower triangular (row a reads columns <= a only)."""
     n, d = xi.shape
-    X = np.empty((n, d))
     for i in range(n):
         for a in range(d):
             s = m[a]
-            for b in range(d):
+            for b in range(a + 1 if lower else d):
                 s += L[a, b] * xi[i, b]
             X[i, a] = s
-    return X
 
 
 @_jit
@@ -352,17 +399,25 @@ def weighted_moments(X, Y, m, w_m, w_c):
     """Moments of y from points X [n, d] (around m) and their images Y [n, dy], streamed point by point:
     mu = sum w_m y_i, S = sum w_c (y_i - mu)(y_i - mu)^T, C = sum w_c (x_i - m)(y_i - mu)^T.
     Returns (mu, S, C, finite): finite is False when Y has a non-finite entry."""
+    d, dy = X.shape[1], Y.shape[1]
+    mu, S, C = np.empty(dy), np.empty((dy, dy)), np.empty((d, dy))
+    return mu, S, C, weighted_moments_into(X, Y, m, w_m, w_c, mu, S, C, np.empty(dy))
+
+
+@_jit
+def weighted_moments_into(X, Y, m, w_m, w_c, mu, S, C, e):
+    """:func:`weighted_moments` into mu [dy], S [dy, dy], C [d, dy] (e [dy]: work space) over X's n rows (Y
+    may have more: they are not read): finite."""
     n, d = X.shape
     dy = Y.shape[1]
-    mu = np.zeros(dy)
+    mu[:] = 0.0
+    S[:] = 0.0
+    C[:] = 0.0
     total = 0.0
     for i in range(n):
         for a in range(dy):
             mu[a] += w_m[i] * Y[i, a]
             total += Y[i, a]
-    S = np.zeros((dy, dy))
-    C = np.zeros((d, dy))
-    e = np.empty(dy)
     for i in range(n):
         w = w_c[i]
         for a in range(dy):
@@ -378,25 +433,93 @@ def weighted_moments(X, Y, m, w_m, w_c):
     for a in range(dy):
         for b in range(a):
             S[a, b] = S[b, a]
-    return mu, S, C, math.isfinite(total)
+    return math.isfinite(total)
 
 
 @_jit
 def affine_moments(H, b, Omega, mu, C):
     """Exact moments of y = H v + b + N(0, Omega) under N(mu, C): (mu_y, S_y, C_vy)."""
-    CH = mmt(C, H)
-    return mv(H, mu) + b, symmetrize(mm(H, CH) + Omega), CH
+    dy, d = H.shape
+    mu_y, S_y, C_vy = np.empty(dy), np.empty((dy, dy)), np.empty((d, dy))
+    affine_moments_into(H, b, Omega, mu, C, mu_y, S_y, C_vy)
+    return mu_y, S_y, C_vy
+
+
+@_jit
+def affine_moments_into(H, b, Omega, mu, C, mu_y, S_y, C_vy):
+    """:func:`affine_moments` into mu_y [dy], S_y [dy, dy], C_vy [d, dy]."""
+    dy, d = H.shape
+    for a in range(d):  # C H^T
+        for p in range(dy):
+            s = 0.0
+            for l in range(d):
+                s += C[a, l] * H[p, l]
+            C_vy[a, p] = s
+    for p in range(dy):
+        s = b[p]
+        for l in range(d):
+            s += H[p, l] * mu[l]
+        mu_y[p] = s
+        for q in range(p + 1):  # H C H^T + Omega, symmetric
+            s = 0.5 * (Omega[p, q] + Omega[q, p])
+            for l in range(d):
+                s += H[p, l] * C_vy[l, q]
+            S_y[p, q] = s
+            S_y[q, p] = s
 
 
 @_jit
 def condition_on_measurement(mu, C, mu_y, S_y, C_vy, target, R):
     """Kalman update on target = g(v) + N(0, R): (mu', C', innovation v, chol(S_y + R), info)."""
-    L, info = cholesky(S_y + R)
-    v = target - mu_y
+    dy, d = S_y.shape[0], mu.shape[0]
+    mu, C = mu.copy(), C.copy()
+    L = np.zeros((dy, dy))
+    info, _ = condition_on_measurement_into(mu, C, mu_y, S_y, C_vy, target, R, L, np.empty(dy), np.empty((dy, d)))
+    return mu, C, target - mu_y, L, info
+
+
+@_jit
+def condition_on_measurement_into(mu, C, mu_y, S_y, C_vy, target, R, L, w, W):
+    """:func:`condition_on_measurement` in place on (mu, C), in whitened form: L = chol(S_y + R),
+    W = L^-1 C_vy^T, w = L^-1 v for the innovation v = target - mu_y; mu += W^T w, C -= W^T W. L [dy, dy]
+    (the factor), w [dy] and W [dy, d]: outputs and work space. Returns (info, log N(v; 0, S_y + R)); on
+    info != 0, mu and C are untouched."""
+    dy, d = S_y.shape[0], mu.shape[0]
+    for i in range(dy):
+        w[i] = target[i] - mu_y[i]
+        for j in range(i + 1):
+            L[i, j] = S_y[i, j] + 0.5 * (R[i, j] + R[j, i])
+    info = cholesky_into(L, L, 0)
     if info != 0:
-        return mu, C, v, L, info
-    SiCT = cho_solve(L, np.ascontiguousarray(C_vy.T))  # S^-1 C_vy^T
-    return mu + mtv(SiCT, v), symmetrize(C - mm(C_vy, SiCT)), v, L, 0
+        return info, 0.0
+    logdet = 0.0
+    for i in range(dy):
+        inv = 1.0 / L[i, i]
+        logdet += math.log(L[i, i])
+        for c in range(d):
+            s = C_vy[c, i]
+            for k in range(i):
+                s -= L[i, k] * W[k, c]
+            W[i, c] = s * inv
+        s = w[i]
+        for k in range(i):
+            s -= L[i, k] * w[k]
+        w[i] = s * inv
+    quad = 0.0
+    for i in range(dy):
+        quad += w[i] * w[i]
+    for a in range(d):
+        s = 0.0
+        for i in range(dy):
+            s += W[i, a] * w[i]
+        mu[a] += s
+        for b in range(a + 1):
+            s = C[a, b]
+            for i in range(dy):
+                s -= W[i, a] * W[i, b]
+            C[a, b] = s
+            C[b, a] = s
+    return 0, -0.5 * (quad + 2.0 * logdet + dy * math.log(2.0 * math.pi))
 
 
 @_jit
@@ -412,9 +535,25 @@ def state_cross(C, P_x, C_xy):
 @_jit
 def predict(mu_y, S_y, C_vy, Q):
     """x' = g(tau) + N(0, Q): (m', P', Cov(x', tau), info of chol(P'))."""
-    P = symmetrize(S_y + Q)
-    info = cholesky(P)[1]
-    return mu_y.copy(), P, np.ascontiguousarray(C_vy.T), info
+    d, dx = C_vy.shape
+    m, P, cross, L = np.empty(dx), np.empty((dx, dx)), np.empty((dx, d)), np.empty((dx, dx))
+    info = predict_into(mu_y, S_y, C_vy, Q, m, P, cross, L)
+    return m, P, cross, info
+
+
+@_jit
+def predict_into(mu_y, S_y, C_vy, Q, m, P, cross, L):
+    """:func:`predict` into m [dx], P [dx, dx], cross [dx, d] and P's Cholesky factor L [dx, dx]: info."""
+    d, dx = C_vy.shape
+    for a in range(dx):
+        m[a] = mu_y[a]
+        for c in range(d):
+            cross[a, c] = C_vy[c, a]
+        for b in range(a + 1):
+            s = 0.5 * ((S_y[a, b] + Q[a, b]) + (S_y[b, a] + Q[b, a]))
+            P[a, b] = s
+            P[b, a] = s
+    return cholesky_into(P, L, 0)
 
 
 @_jit
@@ -431,8 +570,38 @@ def innovation_log_density(v, L):
 def linear_form(L, m, mu_y, S_y, C_xy):
     """The statistical linearisation H = C_xy^T P^-1, b = mu_y - H m, Omega = S_y - H C_xy from the lower
     Cholesky factor L of P: (H [dy, dx], b [dy], Omega [dy, dy])."""
-    H = np.ascontiguousarray(cho_solve(L, C_xy).T)
-    return H, mu_y - mv(H, m), symmetrize(S_y - mm(H, C_xy))
+    dx, dy = C_xy.shape
+    H, b, Omega = np.empty((dy, dx)), np.empty(dy), np.empty((dy, dy))
+    linear_form_into(L, m, mu_y, S_y, C_xy, H, b, Omega)
+    return H, b, Omega
+
+
+@_jit
+def linear_form_into(L, m, mu_y, S_y, C_xy, H, b, Omega):
+    """:func:`linear_form` into H [dy, dx], b [dy], Omega [dy, dy] (symmetric)."""
+    dx, dy = C_xy.shape
+    for p in range(dy):  # row p of H: P^-1 C_xy[:, p] = L^-T L^-1 C_xy[:, p]
+        for i in range(dx):
+            s = C_xy[i, p]
+            for k in range(i):
+                s -= L[i, k] * H[p, k]
+            H[p, i] = s / L[i, i]
+        for i in range(dx - 1, -1, -1):
+            s = H[p, i]
+            for k in range(i + 1, dx):
+                s -= L[k, i] * H[p, k]
+            H[p, i] = s / L[i, i]
+        s = mu_y[p]
+        for i in range(dx):
+            s -= H[p, i] * m[i]
+        b[p] = s
+    for p in range(dy):
+        for q in range(p + 1):
+            s = 0.5 * (S_y[p, q] + S_y[q, p])
+            for i in range(dx):
+                s -= H[p, i] * C_xy[i, q]
+            Omega[p, q] = s
+            Omega[q, p] = s
 
 
 @_jit
@@ -773,6 +942,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     d = dx + du
     r = E.shape[1]
     rT = E_T.shape[0]
+    n = xi.shape[0]
     prior_mean = np.empty((T, d))
     prior_cov = np.empty((T, d, d))
     filt_mean = np.empty((T, d))
@@ -798,108 +968,142 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     if roll:
         x_r[0] = x_r0
     riding = roll  # until the rollout's state is no longer finite (the rest stays NaN)
+    # work space: the loop allocates nothing but the model functions' outputs
+    m, P, Lp = m0.copy(), P0.copy(), np.zeros((dx, dx))  # the predicted state and its Cholesky factor
+    mu, C, Lc = np.empty(d), np.empty((d, d)), np.zeros((d, d))  # the belief over tau and its factor
+    X = np.empty((n, d))
+    Xx, U = np.empty((n, dx)), np.empty((n, du))  # the points' x and u parts (with the rollout: one row more)
+    Xr, Ur = np.empty((n + 1 if roll else 0, dx)), np.empty((n + 1 if roll else 0, du))
+    Ys, mu_s, S_s, C_s, e_s = np.empty((n, r)), np.empty(r), np.empty((r, r)), np.empty((d, r)), np.empty(r)
+    L_s, w_s, W_s = np.zeros((r, r)), np.empty(r), np.empty((r, d))
+    mu_d, S_d, C_d, e_d = np.empty(dx), np.empty((dx, dx)), np.empty((d, dx)), np.empty(dx)
     noise_y = np.eye(r) / alpha
-    zero_r = np.zeros(r)
-    zero_rr = np.zeros((r, r))
+    zero_r, zero_rr, zero_xx = np.zeros(r), np.zeros((r, r)), np.zeros((dx, dx))
+    have_Lp = cholesky_into(P, Lp, 0) == 0
     log_lik = 0.0
-    mu = m0.copy()
-    C = P0.copy()
     for t in range(T):
-        pred_mean[t] = mu
-        pred_cov[t] = C
+        pred_mean[t] = m
+        pred_cov[t] = P
         if expert:
-            K, k, S = expert_gaussian(mu, Kc[t], kc[t], Sc[t], mu_ol[t], S_ol[t], state_mean[t], whiten[t])
+            K, k, S = expert_gaussian(m, Kc[t], kc[t], Sc[t], mu_ol[t], S_ol[t], state_mean[t], whiten[t])
         else:
             K, k, S = Kc[t], kc[t], Sc[t]
         lin_K[t] = K
         lin_k[t] = k
         lin_S[t] = S
-        mu, C = condition_on_prior(mu, C, K, k, S)
+        condition_on_prior_into(m, P, K, k, S, mu, C)
         prior_mean[t] = mu
         prior_cov[t] = C
         if r > 0 and condition:
             if stage_affine:
-                mu_y, S_y, C_vy = affine_moments(E[t], zero_r, zero_rr, mu, C)
+                affine_moments_into(E[t], zero_r, zero_rr, mu, C, mu_s, S_s, C_s)
             else:
-                Lc, info = cholesky(C)
-                if info != 0:
+                if _factor(C, Lc, Lp, have_Lp, dx) != 0:
                     return _failed(5, t)
-                X = points_from_root(mu, Lc, xi)
-                Z = _stage(h, py_h, 1, t, np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
-                if not _shape_ok(Z, X.shape[0], E.shape[2]):
+                points_into(mu, Lc, xi, X, True)
+                _split(X, Xx, U, dx)
+                Z = _stage(h, py_h, 1, t, Xx, U)
+                if not _shape_ok(Z, n, E.shape[2]):
                     return _failed(8, t)
-                Y = mmt(Z, E[t])
-                mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)
-                if not finite:
+                Et = E[t]
+                for i in range(n):  # Y = Z E_t^T
+                    for p in range(r):
+                        acc = 0.0
+                        for q in range(Z.shape[1]):
+                            acc += Z[i, q] * Et[p, q]
+                        Ys[i, p] = acc
+                if not weighted_moments_into(X, Ys, mu, w_m, w_c, mu_s, S_s, C_s, e_s):
                     return _failed(2, t)
-                st_H[t], st_b[t], st_O[t] = linear_form(Lc, mu, mu_y, S_y, C_vy)
-            mu, C, v, L, info = condition_on_measurement(mu, C, mu_y, S_y, C_vy, y_star[t], noise_y)
+                linear_form_into(Lc, mu, mu_s, S_s, C_s, st_H[t], st_b[t], st_O[t])
+            info, ll = condition_on_measurement_into(mu, C, mu_s, S_s, C_s, y_star[t], noise_y, L_s, w_s, W_s)
             if info != 0:
-                return _failed(3 if np.isfinite(S_y).all() else 6, t)
-            log_lik += innovation_log_density(v, L)
+                return _failed(3 if np.isfinite(S_s).all() else 6, t)
+            log_lik += ll
         filt_mean[t] = mu
         filt_cov[t] = C
         if dyn_affine:
-            mu_y, S_y, C_vy = affine_moments(F[t], c[t], np.zeros((dx, dx)), mu, C)
+            affine_moments_into(F[t], c[t], zero_xx, mu, C, mu_d, S_d, C_d)
         else:
-            Lc, info = cholesky(C)
-            if info != 0:
+            conditioned = r > 0 and condition
+            if _factor(C, Lc, Lp, have_Lp and not conditioned, dx) != 0:
                 return _failed(5, t)
-            X = points_from_root(mu, Lc, xi)
-            n = X.shape[0]
-            rows = n + 1 if riding else n
-            Xx = np.empty((rows, dx))
-            U = np.empty((rows, du))
-            Xx[:n] = X[:, :dx]
-            U[:n] = X[:, dx:]
+            points_into(mu, Lc, xi, X, True)
+            Xf, Uf = (Xr, Ur) if riding else (Xx, U)
+            _split(X, Xf, Uf, dx)
             if riding:  # the rollout's row: its state and commanded action
-                Xx[n] = x_r[t]
-                u_r[t] = mv(K_r[t], x_r[t]) + k_r[t]
-                U[n] = u_r[t]
-            for i in range(rows):
+                for i in range(du):
+                    acc = k_r[t, i]
+                    for j in range(dx):
+                        acc += K_r[t, i, j] * x_r[t, j]
+                    u_r[t, i] = acc
+                    Uf[n, i] = acc
+                for j in range(dx):
+                    Xf[n, j] = x_r[t, j]
+            for i in range(Uf.shape[0]):
                 for j in range(du):
-                    U[i, j] = min(max(U[i, j], low[j]), high[j])
-            Y = _stage(f, py_f, 0, t, Xx, U)
-            if not _shape_ok(Y, rows, dx):
+                    Uf[i, j] = min(max(Uf[i, j], low[j]), high[j])
+            Y = _stage(f, py_f, 0, t, Xf, Uf)
+            if not _shape_ok(Y, Xf.shape[0], dx):
                 return _failed(9, t)
             if riding:
-                x_r[t + 1] = Y[n]
                 for j in range(dx):
+                    x_r[t + 1, j] = Y[n, j]
                     if not math.isfinite(Y[n, j]):
                         riding = False
-            mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m, w_c)  # the first n rows: the points'
-            if not finite:
+            if not weighted_moments_into(X, Y, mu, w_m, w_c, mu_d, S_d, C_d, e_d):  # the points' n rows
                 return _failed(1, t)
-            dyn_H[t], dyn_b[t], dyn_O[t] = linear_form(Lc, mu, mu_y, S_y, C_vy)
-        mu, C, cross_t, info = predict(mu_y, S_y, C_vy, Q[t])
-        cross[t] = cross_t
+            linear_form_into(Lc, mu, mu_d, S_d, C_d, dyn_H[t], dyn_b[t], dyn_O[t])
+        info = predict_into(mu_d, S_d, C_d, Q[t], m, P, cross[t], Lp)
         if info != 0:
-            return _failed(4 if np.isfinite(C).all() else 7, t + 1)
-    pred_mean[T] = mu
-    pred_cov[T] = C
+            return _failed(4 if np.isfinite(P).all() else 7, t + 1)
+        have_Lp = True
+    pred_mean[T] = m
+    pred_cov[T] = P
     if rT > 0 and condition:
         if term_affine:
-            mu_y, S_y, C_vy = affine_moments(E_T, np.zeros(rT), np.zeros((rT, rT)), mu, C)
+            mu_y, S_y, C_vy = affine_moments(E_T, np.zeros(rT), np.zeros((rT, rT)), m, P)
         else:
-            Lc, info = cholesky(C)
-            if info != 0:
-                return _failed(5, T)
-            X = points_from_root(mu, Lc, xi_x)
+            X = np.empty((xi_x.shape[0], dx))
+            points_into(m, Lp, xi_x, X, True)
             Z = _state(h_T, py_h_T, T, X)
             if not _shape_ok(Z, X.shape[0], E_T.shape[1]):
                 return _failed(8, T)
             Y = mmt(Z, E_T)
-            mu_y, S_y, C_vy, finite = weighted_moments(X, Y, mu, w_m_x, w_c_x)
+            mu_y, S_y, C_vy, finite = weighted_moments(X, Y, m, w_m_x, w_c_x)
             if not finite:
                 return _failed(2, T)
-            tm_H[0], tm_b[0], tm_O[0] = linear_form(Lc, mu, mu_y, S_y, C_vy)
-        mu, C, v, L, info = condition_on_measurement(mu, C, mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha)
+            linear_form_into(Lp, m, mu_y, S_y, C_vy, tm_H[0], tm_b[0], tm_O[0])
+        info, ll = condition_on_measurement_into(m, P, mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha, np.zeros((rT, rT)),
+                                                 np.empty(rT), np.empty((rT, dx)))
         if info != 0:
             return _failed(3 if np.isfinite(S_y).all() else 6, T)
-        log_lik += innovation_log_density(v, L)
-    return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C),
+        log_lik += ll
+    return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, m, P),
             (lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O),
             (x_r, u_r), log_lik, 0, 0)
+
+
+@_jit
+def _factor(C, L, Lp, reuse, dx):
+    """chol(C) into L: with ``reuse``, C's leading [dx, dx] block is the predicted covariance whose factor Lp
+    holds (its columns are copied, the rest computed): info."""
+    if reuse:
+        for i in range(dx):
+            for j in range(i + 1):
+                L[i, j] = Lp[i, j]
+        return cholesky_into(C, L, dx)
+    return cholesky_into(C, L, 0)
+
+
+@_jit
+def _split(X, Xx, U, dx):
+    """The first X.shape[0] rows of Xx and U: X's x and u parts."""
+    n, d = X.shape
+    for i in range(n):
+        for j in range(dx):
+            Xx[i, j] = X[i, j]
+        for j in range(d - dx):
+            U[i, j] = X[i, dx + j]
 
 
 @_jit
