@@ -194,80 +194,152 @@ class PoleChainParams:
 
 # ---- the compiled closed form -------------------------------------------------------------------
 
+@nb.njit(cache=True, inline="always")
+def _one_pole(theta, omega, force, a0, ag0, b00, inv_m0):
+    """(xddot, thetaddot) of the cart-pole: the 2 x 2 system M qddot = tau - h - G by LDL^T.
+
+    a0 = a_1, ag0 = a_1 g, b00 = b_11, inv_m0 = 1 / M_00; scalars only (no arrays, so nothing to
+    reference-count in the point loop)."""
+    c0, s0 = np.cos(theta), np.sin(theta)
+    m10 = a0 * c0                               # M_10
+    r0 = force + a0 * s0 * (omega * omega)      # tau_0 - h_0
+    l10 = m10 * inv_m0                          # L_10; D_0 = M_00
+    tdd = (ag0 * s0 - l10 * r0) / (b00 - l10 * m10)
+    return r0 * inv_m0 - l10 * tdd, tdd
+
+
+@nb.njit(cache=True, inline="always")
+def _two_poles(theta0, theta1, omega0, omega1, force, a0, a1, ag0, ag1, b00, b01, b10, b11, inv_m0):
+    """(xddot, thetaddot_1, thetaddot_2) of the double cart-pole: the 3 x 3 system by LDL^T, with
+    cos/sin(theta_2 - theta_1) from one cos/sin pair per angle (scalars only, as :func:`_one_pole`)."""
+    c0, s0 = np.cos(theta0), np.sin(theta0)
+    c1, s1 = np.cos(theta1), np.sin(theta1)
+    w0, w1 = omega0 * omega0, omega1 * omega1
+    c10 = c1 * c0 + s1 * s0                     # cos(theta_2 - theta_1)
+    s10 = s1 * c0 - c1 * s0                     # sin(theta_2 - theta_1) = -sin(theta_1 - theta_2)
+    m10, m20, m21 = a0 * c0, a1 * c1, b10 * c10
+    r0 = force + a0 * s0 * w0 + a1 * s1 * w1    # tau - h - G
+    r1 = ag0 * s0 + b01 * s10 * w1
+    r2 = ag1 * s1 - b10 * s10 * w0
+    l10, l20 = m10 * inv_m0, m20 * inv_m0       # column 0 of L (D_0 = M_00)
+    d1 = b00 - l10 * m10
+    inv1 = 1.0 / d1
+    m21 = m21 - l10 * m20
+    l21 = m21 * inv1
+    d2 = b11 - l20 * m20 - l21 * m21
+    y1 = r1 - l10 * r0                          # L y = r (y_0 = r_0)
+    t2 = (r2 - l20 * r0 - l21 * y1) / d2        # L^T qddot = D^-1 y
+    t1 = y1 * inv1 - l21 * t2
+    return r0 * inv_m0 - l10 * t1 - l20 * t2, t1, t2
+
+
 @nb.njit(cache=True)
-def _accelerations(q, qd, force, a, b, total_mass, gravity, M, rhs):
-    """qddot of one state (q, qdot [n+1]) under cart force ``force`` into ``rhs`` [n+1]: M(q) qddot =
-    tau - h - G by Cholesky (M [n+1, n+1] is work space: allocation-free, it runs per point and step)."""
+def _accelerations(e, force, a, b, inv_m0, gravity, M, cs, K, g):
+    """Any number of poles: qddot of the state e = [q, qdot] [2(n+1)] into K[g, n+1:] by LDL^T of M(q)
+    (only its lower triangle is formed; M [>= n+1, >= n+1] and cs [2, >= n] are work space, so the point
+    loop allocates nothing). One cos/sin pair per pole; cos/sin(theta_i - theta_j) by the difference
+    identities, the diagonal (cos 0 = 1, sin 0 = 0) left out."""
     n = a.shape[0]
     k = n + 1
-    M[0, 0] = total_mass
-    rhs[0] = force
     for i in range(n):
-        ci, si = np.cos(q[1 + i]), np.sin(q[1 + i])
-        M[0, 1 + i] = M[1 + i, 0] = a[i] * ci
-        rhs[0] += a[i] * si * qd[1 + i] ** 2
-        s = 0.0
-        for j in range(n):
-            M[1 + i, 1 + j] = b[i, j] * np.cos(q[1 + i] - q[1 + j])
-            s += b[i, j] * np.sin(q[1 + i] - q[1 + j]) * qd[1 + j] ** 2
-        rhs[1 + i] = -s + a[i] * gravity * si
-    for j in range(k):  # Cholesky in place (M is symmetric positive definite)
-        for p in range(j):
-            M[j, j] -= M[j, p] ** 2
-        M[j, j] = np.sqrt(M[j, j])
+        th = e[1 + i]
+        ci, si = np.cos(th), np.sin(th)  # one sincos
+        cs[0, i] = ci
+        cs[1, i] = si
+    r0 = force
+    for i in range(n):
+        ci, si = cs[0, i], cs[1, i]
+        wi = e[k + 1 + i] * e[k + 1 + i]
+        M[1 + i, 0] = a[i] * ci
+        M[1 + i, 1 + i] = b[i, i]
+        r0 += a[i] * si * wi
+        K[g, k + 1 + i] = a[i] * gravity * si
+        for j in range(i):  # j < i: h_i += b_ij sin(q_i - q_j) w_j, h_j += b_ji sin(q_j - q_i) w_i
+            cij = ci * cs[0, j] + si * cs[1, j]
+            sij = si * cs[0, j] - ci * cs[1, j]
+            M[1 + i, 1 + j] = b[i, j] * cij
+            K[g, k + 1 + i] -= b[i, j] * sij * (e[k + 1 + j] * e[k + 1 + j])
+            K[g, k + 1 + j] += b[j, i] * sij * wi
+    K[g, k] = r0
+    for j in range(k):  # right-looking LDL^T in place: L below the diagonal, 1 / D on it
+        inv = inv_m0 if j == 0 else 1.0 / M[j, j]
         for i in range(j + 1, k):
-            for p in range(j):
-                M[i, j] -= M[i, p] * M[j, p]
-            M[i, j] /= M[j, j]
-    for i in range(k):
-        for p in range(i):
-            rhs[i] -= M[i, p] * rhs[p]
-        rhs[i] /= M[i, i]
-    for i in range(k - 1, -1, -1):
-        for p in range(i + 1, k):
-            rhs[i] -= M[p, i] * rhs[p]
-        rhs[i] /= M[i, i]
+            l = M[i, j] * inv
+            for m in range(j + 1, i + 1):
+                M[i, m] -= l * M[m, j]
+        for i in range(j + 1, k):
+            M[i, j] *= inv
+        M[j, j] = inv
+    for i in range(1, k):  # L y = r
+        v = K[g, k + i]
+        for j in range(i):
+            v -= M[i, j] * K[g, k + j]
+        K[g, k + i] = v
+    for i in range(k - 1, -1, -1):  # L^T qddot = D^-1 y
+        v = K[g, k + i] * M[i, i]
+        for j in range(i + 1, k):
+            v -= M[j, i] * K[g, k + j]
+        K[g, k + i] = v
 
 
 @nb.njit(cache=True)
 def chain_step(x, u, a, b, total_mass, gravity, gear, force_limit, h, substeps, rk4):
-    """:meth:`PoleChainParams.step` for a batch x [N, 2(n+1)], u [N, 1] at substep h (compiled)."""
+    """:meth:`PoleChainParams.step` for a batch x [N, 2(n+1)], u [N, 1] at substep h (compiled).
+
+    The point loop allocates nothing and, for one and two poles, passes no arrays to functions (numba
+    reference-counts array arguments, which costs more than the maths here): these use the scalar closed
+    forms :func:`_one_pole` / :func:`_two_poles`, about 2x (Euler) and 2.5-3x (RK4) faster than the
+    general :func:`_accelerations` (measured), which serves more poles. Each integrator stage g evaluates
+    the state ev and stores its derivative [qdot, qddot] in K[g]; semi-implicit Euler is one stage, RK4
+    four."""
     N, dx = x.shape
     k = dx // 2
+    n = k - 1
     out = np.empty((N, dx))
-    M = np.empty((k, k))
-    work = np.empty((11, k))  # q, qd, and RK4's stages
-    q, qd, acc = work[0], work[1], work[2]
-    for s in range(N):
-        force = gear * min(max(u[s, 0], -force_limit), force_limit)
-        for i in range(k):
-            q[i] = x[s, i]
-            qd[i] = x[s, k + i]
+    work = np.empty((8 + k, max(dx, 1)))
+    st, ev = work[0], work[1]   # the state at the start of the substep, the state a stage is evaluated at
+    K = work[2:6]               # stage derivatives [qdot, qddot]
+    M = work[6:6 + k]           # M(q) and its LDL^T (general loop)
+    cs = work[6 + k:]           # cos, sin of the pole angles (general loop)
+    hh, h6 = 0.5 * h, h / 6
+    inv_m0 = 1.0 / total_mass
+    a0 = a[0] if n >= 1 else 0.0
+    a1 = a[1] if n >= 2 else 0.0
+    ag0, ag1 = a0 * gravity, a1 * gravity
+    b00 = b[0, 0] if n >= 1 else 0.0
+    b01, b10, b11 = (b[0, 1], b[1, 0], b[1, 1]) if n >= 2 else (0.0, 0.0, 0.0)
+    stages = 4 if rk4 else 1
+    for p in range(N):
+        force = gear * min(max(u[p, 0], -force_limit), force_limit)
+        for i in range(dx):
+            st[i] = x[p, i]
         for _ in range(substeps):
-            if not rk4:
-                _accelerations(q, qd, force, a, b, total_mass, gravity, M, acc)
+            for g in range(stages):
+                if g == 0:
+                    for i in range(dx):
+                        ev[i] = st[i]
+                else:  # RK4: q + h/2 k1, q + h/2 k2, q + h k3
+                    w = hh if g < 3 else h
+                    for i in range(dx):
+                        ev[i] = st[i] + w * K[g - 1, i]
+                if n == 1:
+                    K[g, 2], K[g, 3] = _one_pole(ev[1], ev[3], force, a0, ag0, b00, inv_m0)
+                elif n == 2:
+                    K[g, 3], K[g, 4], K[g, 5] = _two_poles(ev[1], ev[2], ev[4], ev[5], force, a0, a1, ag0, ag1,
+                                                           b00, b01, b10, b11, inv_m0)
+                else:
+                    _accelerations(ev, force, a, b, inv_m0, gravity, M, cs, K, g)
                 for i in range(k):
-                    qd[i] = qd[i] + h * acc[i]
-                    q[i] = q[i] + h * qd[i]
-            else:
-                a1, a2, a3, a4 = work[3], work[4], work[5], work[6]
-                q2, qd2, q3, qd3 = work[7], work[8], work[9], work[10]
-                _accelerations(q, qd, force, a, b, total_mass, gravity, M, a1)
+                    K[g, i] = ev[k + i]
+            if rk4:
+                for i in range(dx):
+                    st[i] = st[i] + h6 * (K[0, i] + 2 * K[1, i] + 2 * K[2, i] + K[3, i])
+            else:  # semi-implicit Euler: velocity first, then position with the new velocity
                 for i in range(k):
-                    q2[i], qd2[i] = q[i] + 0.5 * h * qd[i], qd[i] + 0.5 * h * a1[i]
-                _accelerations(q2, qd2, force, a, b, total_mass, gravity, M, a2)
-                for i in range(k):
-                    q3[i], qd3[i] = q[i] + 0.5 * h * qd2[i], qd[i] + 0.5 * h * a2[i]
-                _accelerations(q3, qd3, force, a, b, total_mass, gravity, M, a3)
-                for i in range(k):  # q4, qd4 overwrite q2, qd2 (no longer needed after the sum below)
-                    q2[i], qd2[i] = q[i] + h * qd3[i], qd[i] + h * a3[i]
-                _accelerations(q2, qd2, force, a, b, total_mass, gravity, M, a4)
-                for i in range(k):
-                    q[i] = q[i] + h / 6 * (qd[i] + 2 * (qd[i] + 0.5 * h * a1[i]) + 2 * qd3[i] + qd2[i])
-                    qd[i] = qd[i] + h / 6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i])
-        for i in range(k):
-            out[s, i] = q[i]
-            out[s, k + i] = qd[i]
+                    st[k + i] = st[k + i] + h * K[0, k + i]
+                    st[i] = st[i] + h * st[k + i]
+        for i in range(dx):
+            out[p, i] = st[i]
     return out
 
 
