@@ -225,7 +225,19 @@ def qr_r(M, lead=0, top=0):
     (R = Q^T M; the signs of R's rows are whatever the reflections give). When the first ``lead`` columns
     of M are zero below row ``top``, their reflections skip those rows (exact: they only ever meet zeros)."""
     A = M.copy()
+    qr_into(A, A.shape[0], lead, top)
     nrow, ncol = A.shape
+    R = np.zeros((ncol, ncol))
+    for i in range(min(nrow, ncol)):
+        for c in range(i, ncol):
+            R[i, c] = A[i, c]
+    return R
+
+
+@_jit
+def qr_into(A, nrow, lead, top):
+    """:func:`qr_r` in place on A's first ``nrow`` rows: R = A[:ncol] upper triangle (below it, zeros)."""
+    ncol = A.shape[1]
     for j in range(min(nrow, ncol)):
         last = top if j < lead else nrow
         norm = 0.0
@@ -251,11 +263,6 @@ def qr_r(M, lead=0, top=0):
         A[j, j] = alpha
         for i in range(j + 1, last):
             A[i, j] = 0.0
-    R = np.zeros((ncol, ncol))
-    for i in range(min(nrow, ncol)):
-        for c in range(i, ncol):
-            R[i, c] = A[i, c]
-    return R
 
 
 @_jit
@@ -664,57 +671,108 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
     G = np.empty((T, dx, d))
     g = np.empty((T, dx))
     Sw = np.empty((T, dx, dx))
-    R = A_T.copy()
-    dv = r_T.copy()
+    # work space: the loop allocates nothing but the dynamics noise root
+    M = np.zeros((max(max(A_T.shape[0], dx) + dx + du + rows, ncol), ncol))
+    Lp, Wpi = np.zeros((du, du)), np.zeros((du, du))
+    Ruu_inv, Rww_inv, LqRi = np.zeros((du, du)), np.zeros((dx, dx)), np.empty((dx, dx))
+    R, dv = A_T.copy(), r_T.copy()  # the message from x_{t+1}: R x = dv (+ noise)
+    R_next, dv_next = np.empty((dx, dx)), np.empty(dx)
     for t in range(T - 1, -1, -1):
         Lq = noise_root(Q[t])
-        Lp, info = cholesky(Sp[t])
-        if info != 0:
+        if cholesky_into(Sp[t], Lp, 0) != 0:
             return (np.empty((T, d)), np.empty((T, d, d)), np.empty(dx), np.empty((dx, dx)), K, k, Spi, t + 1)
         nm = R.shape[0]
         nrow = max(nm + dx + du + rows, ncol)
-        M = np.zeros((nrow, ncol))
-        Ft = F[t]
-        if nm > 0:  # [R' L_q, R' F_u, R' F_x | d' - R' c]
-            RF = mm(R, Ft)
-            M[:nm, :dx] = mm(R, Lq)
-            M[:nm, dx:d] = RF[:, dx:]
-            M[:nm, d:d + dx] = RF[:, :dx]
-            M[:nm, ncol - 1] = dv - mv(R, c[t])
+        M[:nrow] = 0.0
+        Ft, ct = F[t], c[t]
+        for i in range(nm):  # [R' L_q, R' F_u, R' F_x | d' - R' c]
+            for j in range(dx):
+                acc = 0.0
+                for l in range(dx):  # L_q: a Cholesky factor or an eigen-root
+                    acc += R[i, l] * Lq[l, j]
+                M[i, j] = acc
+            for j in range(d):
+                acc = 0.0
+                for l in range(dx):
+                    acc += R[i, l] * Ft[l, j]
+                M[i, d + j if j < dx else j] = acc
+            acc = dv[i]
+            for l in range(dx):
+                acc -= R[i, l] * ct[l]
+            M[i, ncol - 1] = acc
         for i in range(dx):  # w's prior
             M[nm + i, i] = 1.0
-        # the control prior: W_pi u - W_pi K x = W_pi k
-        Wpi = solve_lower(Lp, np.eye(du))
-        o = nm + dx
-        M[o:o + du, dx:d] = Wpi
-        M[o:o + du, d:d + dx] = -mm(Wpi, Kp[t])
-        M[o:o + du, ncol - 1] = mv(Wpi, kp[t])
+        o = nm + dx  # the control prior: W_pi u - W_pi K x = W_pi k, W_pi = chol(Sigma)^-1
+        _lower_inverse(Lp, Wpi)
+        Kt, kt = Kp[t], kp[t]
+        for i in range(du):
+            acc = 0.0
+            for l in range(i + 1):
+                M[o + i, dx + l] = Wpi[i, l]
+                acc += Wpi[i, l] * kt[l]
+            M[o + i, ncol - 1] = acc
+            for j in range(dx):
+                acc = 0.0
+                for l in range(i + 1):
+                    acc += Wpi[i, l] * Kt[l, j]
+                M[o + i, d + j] = -acc
         o += du
-        At = A[t]
-        M[o:o + rows, dx:d] = At[:, dx:]
-        M[o:o + rows, d:d + dx] = At[:, :dx]
-        M[o:o + rows, ncol - 1] = r[t]
-        Rt = qr_r(M, dx, nm + dx)  # w's columns: nonzero in the message's rows and w's prior only
-        Rww = np.ascontiguousarray(Rt[:dx, :dx])
-        Rwu = np.ascontiguousarray(Rt[:dx, dx:d])
-        Rwx = np.ascontiguousarray(Rt[:dx, d:d + dx])
-        dw = np.ascontiguousarray(Rt[:dx, ncol - 1])
-        Ruu = np.ascontiguousarray(Rt[dx:d, dx:d])
-        Rux = np.ascontiguousarray(Rt[dx:d, d:d + dx])
-        du_ = np.ascontiguousarray(Rt[dx:d, ncol - 1])
-        # the posterior controller p(u_t | x_t)
-        Ruu_inv = solve_upper(Ruu, np.eye(du))
-        K[t] = -mm(Ruu_inv, Rux)
-        k[t] = mv(Ruu_inv, du_)
-        Spi[t] = symmetrize(mmt(Ruu_inv, Ruu_inv))
+        At, rt = A[t], r[t]
+        for i in range(rows):
+            for j in range(du):
+                M[o + i, dx + j] = At[i, dx + j]
+            for j in range(dx):
+                M[o + i, d + j] = At[i, j]
+            M[o + i, ncol - 1] = rt[i]
+        qr_into(M, nrow, dx, nm + dx)  # w's columns: nonzero in the message's rows and w's prior only
+        # the posterior controller p(u_t | x_t) from the u rows: Ruu u + Rux x = du
+        _upper_inverse(M[dx:d, dx:d], Ruu_inv)
+        for i in range(du):
+            acc = 0.0
+            for l in range(i, du):
+                acc += Ruu_inv[i, l] * M[dx + l, ncol - 1]
+            k[t, i] = acc
+            for j in range(dx):
+                acc = 0.0
+                for l in range(i, du):
+                    acc += Ruu_inv[i, l] * M[dx + l, d + j]
+                K[t, i, j] = -acc
+            for j in range(i + 1):
+                acc = 0.0
+                for l in range(i, du):
+                    acc += Ruu_inv[i, l] * Ruu_inv[j, l]
+                Spi[t, i, j] = acc
+                Spi[t, j, i] = acc
         # x_{t+1} | tau_t: F tau + c + L_q w with w | tau from the first block row
-        LqRi = mm(Lq, solve_upper(Rww, np.eye(dx)))
-        G[t, :, :dx] = Ft[:, :dx] - mm(LqRi, Rwx)
-        G[t, :, dx:] = Ft[:, dx:] - mm(LqRi, Rwu)
-        g[t] = c[t] + mv(LqRi, dw)
-        Sw[t] = mmt(LqRi, LqRi)
-        R = np.ascontiguousarray(Rt[d:d + dx, d:d + dx])
-        dv = np.ascontiguousarray(Rt[d:d + dx, ncol - 1])
+        _upper_inverse(M[:dx, :dx], Rww_inv)
+        for i in range(dx):
+            for j in range(dx):
+                acc = 0.0
+                for l in range(j + 1):  # Rww^-1 upper triangular
+                    acc += Lq[i, l] * Rww_inv[l, j]
+                LqRi[i, j] = acc
+        for i in range(dx):
+            acc = ct[i]
+            for l in range(dx):
+                acc += LqRi[i, l] * M[l, ncol - 1]
+            g[t, i] = acc
+            for j in range(d):
+                col = d + j if j < dx else j  # Rwx for x, Rwu for u
+                acc = Ft[i, j]
+                for l in range(dx):
+                    acc -= LqRi[i, l] * M[l, col]
+                G[t, i, j] = acc
+            for j in range(i + 1):
+                acc = 0.0
+                for l in range(dx):
+                    acc += LqRi[i, l] * LqRi[j, l]
+                Sw[t, i, j] = acc
+                Sw[t, j, i] = acc
+        for i in range(dx):  # the message to x_t
+            for j in range(dx):
+                R_next[i, j] = M[d + i, d + j]
+            dv_next[i] = M[d + i, ncol - 1]
+        R, dv = R_next, dv_next
     # x_0: its prior and the message
     M0 = np.zeros((max(2 * dx, dx + 1), dx + 1))
     M0[:dx, :dx] = W0
@@ -730,18 +788,41 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
     S = symmetrize(mmt(R0_inv, R0_inv))
     mean = np.empty((T, d))
     cov = np.empty((T, d, d))
-    for t in range(T):
-        KS = mm(K[t], S)
-        mean[t, :dx] = s
-        mean[t, dx:] = mv(K[t], s) + k[t]
-        cov[t, :dx, :dx] = S
-        cov[t, dx:, :dx] = KS
-        cov[t, :dx, dx:] = KS.T
-        cov[t, dx:, dx:] = symmetrize(mmt(KS, K[t]) + Spi[t])
-        Gt = G[t]
-        s = mv(Gt, mean[t]) + g[t]
-        S = symmetrize(mmt(mm(Gt, cov[t]), Gt) + Sw[t])
+    cross = np.empty((d, dx))
+    for t in range(T):  # tau_t = [x; K x + k + N(0, Sigma_pi)], x_{t+1} = G tau + g + N(0, Sw)
+        condition_on_prior_into(s, S, K[t], k[t], Spi[t], mean[t], cov[t])
+        affine_moments_into(G[t], g[t], Sw[t], mean[t], cov[t], s, S, cross)
     return mean, cov, s, S, K, k, Spi, 0
+
+
+@_jit
+def _lower_inverse(L, X):
+    """L^-1 into X (lower triangular) for a lower-triangular L."""
+    n = L.shape[0]
+    for c in range(n):
+        for i in range(c):
+            X[i, c] = 0.0
+        X[c, c] = 1.0 / L[c, c]
+        for i in range(c + 1, n):
+            acc = 0.0
+            for l in range(c, i):
+                acc += L[i, l] * X[l, c]
+            X[i, c] = -acc / L[i, i]
+
+
+@_jit
+def _upper_inverse(R, X):
+    """R^-1 into X (upper triangular) for an upper-triangular R (its strict lower triangle is not read)."""
+    n = R.shape[0]
+    for c in range(n):
+        for i in range(c + 1, n):
+            X[i, c] = 0.0
+        X[c, c] = 1.0 / R[c, c]
+        for i in range(c - 1, -1, -1):
+            acc = 0.0
+            for l in range(i + 1, c + 1):
+                acc += R[i, l] * X[l, c]
+            X[i, c] = -acc / R[i, i]
 
 
 # --- the Gauss-Newton (box-DDP) backward pass of the baselines and the convergence phase ---------
