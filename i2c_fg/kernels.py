@@ -634,16 +634,21 @@ def whiten_stack(H, rhs, cov):
     S, r, n = H.shape
     WH = np.empty((S, r, n))
     Wr = np.empty((S, r))
+    L = np.zeros((r, r))
     for s in range(S):
-        L, info = cholesky(cov[s])
-        if info != 0:
+        if cholesky_into(cov[s], L, 0) != 0:
             return WH, Wr, s + 1
-        WH[s] = solve_lower(L, H[s])
         for i in range(r):
+            inv = 1.0 / L[i, i]
+            for c in range(n):
+                v = H[s, i, c]
+                for k in range(i):
+                    v -= L[i, k] * WH[s, k, c]
+                WH[s, i, c] = v * inv
             v = rhs[s, i]
             for k in range(i):
                 v -= L[i, k] * Wr[s, k]
-            Wr[s, i] = v / L[i, i]
+            Wr[s, i] = v * inv
     return WH, Wr, 0
 
 
@@ -1304,21 +1309,32 @@ def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, py
     info) with info = 1 + the first step whose cov is not positive definite (the caller takes an
     eigen-root) or -(1 + the step) whose features are not finite or of the wrong shape (0: fine); python:
     call the :func:`python_functions` block's Python h (h_T) instead."""
-    S = mean.shape[0]
+    S, d = mean.shape
+    n = xi.shape[0]
     out = np.empty(S)
+    L, X = np.zeros((d, d)), np.empty((n, d))
+    Xx, U = np.empty((n, dx)), np.empty((n, d - dx))
+    r = E.shape[1]
+    Y, mu_y = np.empty((n, r)), np.empty(r)
     for s in range(S):
-        X, info = sigma_points(mean[s], cov[s], xi)
-        if info != 0:
+        if cholesky_into(cov[s], L, 0) != 0:
             return out, s + 1
+        points_into(mean[s], L, xi, X, True)
         if on_state:
             Z = _state(h_T, python, s, X)
         else:
-            Z = _stage(h, python, 1, s, np.ascontiguousarray(X[:, :dx]), np.ascontiguousarray(X[:, dx:]))
-        if not _shape_ok(Z, X.shape[0], E.shape[2]):
+            _split(X, Xx, U, dx)
+            Z = _stage(h, python, 1, s, Xx, U)
+        if not _shape_ok(Z, n, E.shape[2]):
             return out, -(s + 1)
-        Y = mmt(Z, E[s])
-        n, r = Y.shape
-        mu_y = np.zeros(r)
+        Es = E[s]
+        for i in range(n):  # Y = Z E_s^T
+            for p in range(r):
+                acc = 0.0
+                for q in range(Z.shape[1]):
+                    acc += Z[i, q] * Es[p, q]
+                Y[i, p] = acc
+        mu_y[:] = 0.0
         total = 0.0
         for i in range(n):
             for a in range(r):
