@@ -466,9 +466,23 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
 
 
 def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend, rollout=None) -> Forward:
+    """One graph's compiled sweep (:func:`_compiled_forwards` of one): its Forward, or what it raised."""
+    out = _compiled_forwards([graph], plan, condition, backend, [rollout])[0]
+    if isinstance(out, Exception):
+        raise out
+    return out
+
+
+def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) -> list:
+    """The compiled sweeps of graphs of one task that differ only in x_0's prior, the control prior and alpha,
+    side by side (one call of each model function per step on every graph's points, a numpy model's
+    included: :func:`i2c_fg.kernels.run_forward_sweep`): for each graph its Forward or the exception its
+    sweep raised. rollouts: for each graph None or (x0, K, k) of a controller whose rollout rides along
+    (:func:`forward`; all None or none). When a stacked call of a Python model raises, each graph is swept
+    on its own, so that a failure is its own graph's."""
+    graph = graphs[0]
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
-    alpha = graph.alpha
-    control = _control_arrays(graph.factors[plan.control])
+    B = len(graphs)
     dyn = graph.factors[plan.dynamics]
     Q = kernels.contiguous(dyn.noise_cov)[0]
     if dyn.affine is not None:
@@ -484,32 +498,66 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend
     y_star = np.zeros((T, 0)) if stage is None else kernels.contiguous(stage.measurement.target)[0]
     E_T = np.zeros((0, dx)) if terminal is None else kernels.contiguous(terminal.measurement.E[0])[0]
     y_T = np.zeros(0) if terminal is None else kernels.contiguous(terminal.measurement.target[0])[0]
-    initial = graph.initial
-    m0, P0 = kernels.contiguous(initial.target(0), initial.noise(0, alpha))
-    arguments = (m0, P0, Q, F, c, low, high, *control, E, y_star, E_T, y_T, float(alpha), *plan.rule_tau,
+    alphas = np.array([float(g.alpha) for g in graphs])
+    starts = [kernels.contiguous(g.initial.target(0), g.initial.noise(0, g.alpha)) for g in graphs]
+    controls = [_control_arrays(g.factors[plan.control]) for g in graphs]
+    stacked = [np.ascontiguousarray(np.stack(column)) for column in zip(*(a[1:] for a in controls))]
+    arguments = (np.stack([m for m, _ in starts]), np.stack([P for _, P in starts]), Q, F, c, low, high,
+                 np.array([a.expert for a in controls]), *stacked, E, y_star, E_T, y_T, alphas, *plan.rule_tau,
                  *plan.rule_x, bool(condition))
+    rolled = None
+    if rollouts[0] is not None:
+        rolled = [kernels.contiguous(*rollout) for rollout in rollouts]
+        for rollout in rolled:
+            if (rollout[0].shape, rollout[1].shape, rollout[2].shape) != ((dx,), (T, du, dx), (T, du)):
+                raise ValueError(f"rollout must be (x0 [{dx}], K [{T}, {du}, {dx}], k [{T}, {du}]), got shapes "
+                                 f"{[list(a.shape) for a in rollout]}")
+        rolled = tuple(np.stack(column) for column in zip(*rolled))
     names = ("dynamics", "cost", "terminal cost")
-    if rollout is not None:
-        rollout = kernels.contiguous(*rollout)
-        if (rollout[0].shape, rollout[1].shape, rollout[2].shape) != ((dx,), (T, du, dx), (T, du)):
-            raise ValueError(f"rollout must be (x0 [{dx}], K [{T}, {du}, {dx}], k [{T}, {du}]), got shapes "
-                             f"{[list(a.shape) for a in rollout]}")
     if plan.python is None:
-        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, rollout=rollout)
+        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, rollout=rolled)
     else:
         python = tuple(m is not None for m in plan.python)
         try:
             with kernels.python_functions(*plan.python):
-                out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, python=python, rollout=rollout)
+                out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, python=python, rollout=rolled)
         except kernels.ShapeError as error:
+            if B > 1:
+                return [_attempt_forward(g, plan, condition, backend, r) for g, r in zip(graphs, rollouts)]
             raise NumericalError(f"{names[error.slot]} factor: function returned shape {list(error.shape)} for "
                                  f"{error.expected[0]} points, expected {list(error.expected)}",
                                  time_step=error.t) from None
-        if out[3] == 5:  # a belief the compiled sweep cannot factor: the Python-stepped sweep takes eigen-roots
-            return _evaluate(_forward_steps(graph, backend, condition))
+        except Exception:
+            if B > 1:
+                return [_attempt_forward(g, plan, condition, backend, r) for g, r in zip(graphs, rollouts)]
+            raise
     messages, rec, (x_r, u_r), log_lik, status, step = out
-    if status != 0:
-        raise _sweep_failure(status, step, T)
+    results: list = []
+    for b, g in enumerate(graphs):
+        if status[b] == 5 and plan.python is not None:  # a belief the compiled sweep cannot factor:
+            results.append(_attempt(lambda g=g: _evaluate(_forward_steps(g, backend, condition))))  # eigen-roots
+        elif status[b] != 0:
+            results.append(_sweep_failure(status[b], step[b], T))
+        else:
+            results.append(_attempt(lambda b=b, g=g: _forward_of(
+                g, plan, condition, [a[b] for a in messages], [a[b] for a in rec],
+                (x_r[b], u_r[b]) if x_r.shape[1] else None, log_lik[b])))  # affine dynamics: no rollout rode
+    return results
+
+
+def _attempt_forward(graph, plan, condition, backend, rollout):
+    return _attempt(lambda: _compiled_forward(graph, plan, condition, backend, rollout))
+
+
+def _attempt(compute):
+    try:
+        return compute()
+    except Exception as error:  # this graph's failure; the caller decides what it means
+        return error
+
+
+def _forward_of(graph, plan, condition, messages, rec, rollout, log_lik) -> Forward:
+    """One graph's Forward from its rows of the compiled sweeps' results."""
     prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C = messages
     lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O = rec
     _check_finite(("predicted state covariance", pred_cov), ("predicted mean", pred_mean),
@@ -529,11 +577,11 @@ def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend
         else:
             lin[i] = LinearGaussian(tm_H, tm_b, tm_O)
     if condition:
-        log_lik += sum(f.log_normalizer(alpha) for f in graph.costs)
+        log_lik += sum(f.log_normalizer(graph.alpha) for f in graph.costs)
     else:
         log_lik = float("nan")
     return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C,
-                   float(log_lik), lin, (x_r, u_r) if x_r.shape[0] else None)
+                   float(log_lik), lin, rollout)
 
 
 _SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
@@ -733,14 +781,15 @@ def _backward(graph: ControlGraph, backend, smoother: str, fwd: Forward) -> tupl
     return _posterior(graph, backend, smoothed, fwd.log_likelihood), fwd
 
 
-def estep_batch(graphs, backend=None, smoother: str = "information") -> list:
+def estep_batch(graphs, backend=None, smoother: str = "information", rollouts=None) -> list:
     """E-steps of several graphs of one task (the same families but for the control prior and alpha), the
     forward sweeps side by side (:func:`forward_batch`): for each graph, (posterior, forward messages)
-    equal to :func:`estep`'s, or the exception its E-step raised (the others go on)."""
+    equal to :func:`estep`'s, or the exception its E-step raised (the others go on). rollouts: None or one
+    controller (or None) per graph to ride along its sweep (:func:`forward`)."""
     if smoother not in SMOOTHERS:
         raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
     out = []
-    for graph, fwd in zip(graphs, forward_batch(graphs, backend)):
+    for graph, fwd in zip(graphs, forward_batch(graphs, backend, rollouts)):
         if isinstance(fwd, Exception):
             out.append(fwd)
             continue
@@ -751,15 +800,18 @@ def estep_batch(graphs, backend=None, smoother: str = "information") -> list:
     return out
 
 
-def forward_batch(graphs, backend=None) -> list:
+def forward_batch(graphs, backend=None, rollouts=None) -> list:
     """The forward sweeps of several graphs of one task side by side: a step's call of a model function is
     made once on the stacked points of every sweep at that call (the function is batched over rows, so
-    each sweep sees the rows it would get on its own); graphs that sweep compiled run on their own. For
-    each graph its Forward, or the exception its sweep raised (the others go on). When a stacked call
-    raises, or returns no array of the stacked rows, each sweep's call is made on its own, so that a
-    failure is its own sweep's."""
+    each sweep sees the rows it would get on its own): in one compiled call for the graphs that sweep
+    compiled (:func:`_compiled_forwards`; each rollout of ``rollouts`` rides along its graph's sweep), the
+    others stepped in Python. For each graph its Forward, or the exception its sweep raised (the others go
+    on). When a stacked call raises, or returns no array of the stacked rows, each sweep's call is made on
+    its own, so that a failure is its own sweep's."""
     out: list = [None] * len(graphs)
+    rollouts = [None] * len(graphs) if rollouts is None else list(rollouts)
     sweeps, requests = {}, {}
+    groups: dict[tuple, tuple] = {}
 
     def advance(j: int, Y=None, error: Exception | None = None, first: bool = False) -> None:
         sweep = sweeps[j]
@@ -778,14 +830,21 @@ def forward_batch(graphs, backend=None) -> list:
     with np.errstate(over="ignore", invalid="ignore"):
         for j, graph in enumerate(graphs):
             plan = _compiled_plan(graph, backend)
-            if plan is not None and plan.python is None:  # numpy models: the stacked calls below
-                try:
-                    out[j] = _compiled_forward(graph, plan, True, backend)
-                except Exception as error:
-                    out[j] = error
+            if plan is not None:  # graphs sharing every family but the control prior sweep together
+                key = (tuple(id(f) for i, f in enumerate(graph.factors) if i != plan.control),
+                       rollouts[j] is None)
+                groups.setdefault(key, (plan, []))[1].append(j)
             else:
                 sweeps[j] = _forward_steps(graph, backend, True)
                 advance(j, first=True)
+        for plan, members in groups.values():
+            try:
+                swept = _compiled_forwards([graphs[j] for j in members], plan, True, backend,
+                                           [rollouts[j] for j in members])
+            except Exception as error:
+                swept = [error] * len(members)
+            for j, answer in zip(members, swept):
+                out[j] = answer
         while requests:
             calls: dict[tuple, list[int]] = {}
             for j in sorted(requests):

@@ -1001,172 +1001,234 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                    E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
                    roll, x_r0, K_r, k_r,
                    dyn_affine, stage_affine, term_affine, py_f, py_h, py_h_T):
-    """The forward sweep of :func:`i2c_fg.estep.forward` for the standard graph: x_0's prior; the control
-    prior (expert mixture when ``expert``, else the affine (Kc, kc, Sc)); the stage cost
-    y*_t = E_t h(x, u) + N(0, I / alpha) (E_t tau when ``stage_affine``; skipped when E has no rows); the
-    dynamics f(x, clip(u, low, high)) + N(0, Q_t) (F_t tau + c_t when ``dyn_affine``); the terminal cost
-    y*_T = E_T h_T(x_T) (E_T x_T when ``term_affine``; skipped without rows). xi, w_m, w_c: the backend's
-    rule in d = dx + du; xi_x, w_m_x, w_c_x: in dx (terminal cost).
+    """The forward sweeps of :func:`i2c_fg.estep.forward` for B graphs of the standard shape that share every
+    family but x_0's prior, the control prior and alpha, side by side: each model function is called once
+    per step on the stacked points of every start (B = 1: one sweep). Per graph: x_0's prior (m0 [B, dx],
+    P0 [B, dx, dx]); the control prior (expert mixture when ``expert[b]``, else the affine (Kc, kc, Sc)
+    [B, T, ...]); the stage cost y*_t = E_t h(x, u) + N(0, I / alpha[b]) (E_t tau when ``stage_affine``;
+    skipped when E has no rows); the dynamics f(x, clip(u, low, high)) + N(0, Q_t) (F_t tau + c_t when
+    ``dyn_affine``); the terminal cost y*_T = E_T h_T(x_T) (E_T x_T when ``term_affine``; skipped without
+    rows). xi, w_m, w_c: the backend's rule in d = dx + du; xi_x, w_m_x, w_c_x: in dx (terminal cost).
 
-    ``roll`` (with a function f): the noise-free rollout of the controller u_t = K_r[t] x_t + k_r[t] from x_r0
-    rides along, one more row in every call of f (x_{t+1} = f(x_t, clip(u_t, low, high))): its states
-    [T+1, dx] and commanded actions [T, du] come back after the linearisation (empty without ``roll``; from
-    a non-finite state on, NaN and no more rows: a rollout that overflows is the caller's to judge, not a
-    failure of the sweep).
+    ``roll`` (with a function f): the noise-free rollout of the controller u_t = K_r[b, t] x_t + k_r[b, t]
+    from x_r0[b] rides along, one more row per start in every call of f (x_{t+1} = f(x_t, clip(u_t, low,
+    high))): its states [B, T+1, dx] and commanded actions [B, T, du] come back after the linearisation
+    (empty without ``roll``; from a non-finite state on, NaN and no more rows: a rollout that overflows is
+    the caller's to judge, not a failure of the sweep).
 
     Returns the Forward fields, the linearisation (the control prior's forms; the statistical
     linearisations (H, b, Omega) of the stage, dynamics and terminal factors at their beliefs), the
-    rollout (states, actions), the log-likelihood of the innovations and (status, time step):
-    status 0 fine, 1 non-finite dynamics output, 2 non-finite cost output, 3 lost definiteness of a cost
-    innovation covariance, 4 of the predicted state covariance, 5 of a belief covariance, 6 and 7: the
-    cost innovation or predicted state covariance became non-finite, 8 and 9: a cost or the dynamics
-    function returned an array of the wrong shape (a numba function that raised returns [0, 0]). py_f,
-    py_h, py_h_T: call the :func:`python_functions` block's Python function instead.
+    rollout (states, actions), each with a leading B axis, the log-likelihoods of the innovations [B] and
+    (status [B], time step [B]): status 0 fine, 1 non-finite dynamics output, 2 non-finite cost output, 3
+    lost definiteness of a cost innovation covariance, 4 of the predicted state covariance, 5 of a belief
+    covariance, 6 and 7: the cost innovation or predicted state covariance became non-finite, 8 and 9: a
+    cost or the dynamics function returned an array of the wrong shape (a numba function that raised
+    returns [0, 0]). A start that fails drops out of the later calls; the others go on. py_f, py_h, py_h_T:
+    call the :func:`python_functions` block's Python function instead.
     """
     T, dx, _ = Q.shape
-    du = kc.shape[1]
+    B, du = kc.shape[0], kc.shape[2]
     d = dx + du
     r = E.shape[1]
     rT = E_T.shape[0]
     n = xi.shape[0]
-    prior_mean = np.empty((T, d))
-    prior_cov = np.empty((T, d, d))
-    filt_mean = np.empty((T, d))
-    filt_cov = np.empty((T, d, d))
-    pred_mean = np.empty((T + 1, dx))
-    pred_cov = np.empty((T + 1, dx, dx))
-    cross = np.empty((T, dx, d))
-    lin_K = np.empty((T, du, dx))
-    lin_k = np.empty((T, du))
-    lin_S = np.empty((T, du, du))
-    st_H = np.empty((T, r, d))
-    st_b = np.empty((T, r))
-    st_O = np.empty((T, r, r))
-    dyn_H = np.empty((T, dx, d))
-    dyn_b = np.empty((T, dx))
-    dyn_O = np.empty((T, dx, dx))
-    tm_H = np.empty((1, rT, dx))
-    tm_b = np.empty((1, rT))
-    tm_O = np.empty((1, rT, rT))
+    prior_mean = np.empty((B, T, d))
+    prior_cov = np.empty((B, T, d, d))
+    filt_mean = np.empty((B, T, d))
+    filt_cov = np.empty((B, T, d, d))
+    pred_mean = np.empty((B, T + 1, dx))
+    pred_cov = np.empty((B, T + 1, dx, dx))
+    cross = np.empty((B, T, dx, d))
+    lin_K = np.empty((B, T, du, dx))
+    lin_k = np.empty((B, T, du))
+    lin_S = np.empty((B, T, du, du))
+    st_H = np.empty((B, T, r, d))
+    st_b = np.empty((B, T, r))
+    st_O = np.empty((B, T, r, r))
+    dyn_H = np.empty((B, T, dx, d))
+    dyn_b = np.empty((B, T, dx))
+    dyn_O = np.empty((B, T, dx, dx))
+    tm_H = np.empty((B, 1, rT, dx))
+    tm_b = np.empty((B, 1, rT))
+    tm_O = np.empty((B, 1, rT, rT))
     roll = roll and not dyn_affine
-    x_r = np.full((T + 1 if roll else 0, dx), np.nan)
-    u_r = np.full((T if roll else 0, du), np.nan)
+    x_r = np.full((B, T + 1 if roll else 0, dx), np.nan)
+    u_r = np.full((B, T if roll else 0, du), np.nan)
+    riding = np.zeros(B, dtype=np.bool_)  # until a rollout's state is no longer finite (the rest stays NaN)
     if roll:
-        x_r[0] = x_r0
-    riding = roll  # until the rollout's state is no longer finite (the rest stays NaN)
-    # work space: the loop allocates nothing but the model functions' outputs
-    m, P, Lp = m0.copy(), P0.copy(), np.zeros((dx, dx))  # the predicted state and its Cholesky factor
-    mu, C, Lc = np.empty(d), np.empty((d, d)), np.zeros((d, d))  # the belief over tau and its factor
-    X = np.empty((n, d))
-    Xx, U = np.empty((n, dx)), np.empty((n, du))  # the points' x and u parts (with the rollout: one row more)
-    Xr, Ur = np.empty((n + 1 if roll else 0, dx)), np.empty((n + 1 if roll else 0, du))
+        for b in range(B):
+            x_r[b, 0] = x_r0[b]
+            riding[b] = True
+    status = np.zeros(B, dtype=np.int64)
+    step = np.zeros(B, dtype=np.int64)
+    log_lik = np.zeros(B)
+    # work space: the loop allocates nothing but the stacked points and the model functions' outputs
+    m, P, Lp = m0.copy(), P0.copy(), np.zeros((B, dx, dx))  # the predicted states and their Cholesky factors
+    mu, C, Lc = np.empty((B, d)), np.empty((B, d, d)), np.zeros((B, d, d))  # the beliefs over tau and factors
+    X = np.empty((B, n, d))
+    first = np.zeros(B, dtype=np.int64)  # each start's first row in a stacked call
     Ys, mu_s, S_s, C_s, e_s = np.empty((n, r)), np.empty(r), np.empty((r, r)), np.empty((d, r)), np.empty(r)
     L_s, w_s, W_s = np.zeros((r, r)), np.empty(r), np.empty((r, d))
     mu_d, S_d, C_d, e_d = np.empty(dx), np.empty((dx, dx)), np.empty((d, dx)), np.empty(dx)
-    noise_y = np.eye(r) / alpha
     zero_r, zero_rr, zero_xx = np.zeros(r), np.zeros((r, r)), np.zeros((dx, dx))
-    have_Lp = cholesky_into(P, Lp, 0) == 0
-    log_lik = 0.0
+    noise_y = np.empty((B, r, r))
+    have_Lp = np.zeros(B, dtype=np.bool_)
+    for b in range(B):
+        noise_y[b] = np.eye(r) / alpha[b]
+        have_Lp[b] = cholesky_into(P[b], Lp[b], 0) == 0
+    stage_points = r > 0 and condition and not stage_affine
     for t in range(T):
-        pred_mean[t] = m
-        pred_cov[t] = P
-        if expert:
-            K, k, S = expert_gaussian(m, Kc[t], kc[t], Sc[t], mu_ol[t], S_ol[t], state_mean[t], whiten[t])
-        else:
-            K, k, S = Kc[t], kc[t], Sc[t]
-        lin_K[t] = K
-        lin_k[t] = k
-        lin_S[t] = S
-        condition_on_prior_into(m, P, K, k, S, mu, C)
-        prior_mean[t] = mu
-        prior_cov[t] = C
-        if r > 0 and condition:
-            if stage_affine:
-                affine_moments_into(E[t], zero_r, zero_rr, mu, C, mu_s, S_s, C_s)
+        rows = 0
+        for b in range(B):  # the control prior; the stage cost's points
+            if status[b] != 0:
+                continue
+            pred_mean[b, t] = m[b]
+            pred_cov[b, t] = P[b]
+            if expert[b]:
+                K, k, S = expert_gaussian(m[b], Kc[b, t], kc[b, t], Sc[b, t], mu_ol[b, t], S_ol[b, t],
+                                          state_mean[b, t], whiten[b, t])
             else:
-                if _factor(C, Lc, Lp, have_Lp, dx) != 0:
-                    return _failed(5, t)
-                points_into(mu, Lc, xi, X, True)
-                _split(X, Xx, U, dx)
-                Z = _stage(h, py_h, 1, t, Xx, U)
-                if not _shape_ok(Z, n, E.shape[2]):
-                    return _failed(8, t)
-                Et = E[t]
-                for i in range(n):  # Y = Z E_t^T
-                    for p in range(r):
-                        acc = 0.0
-                        for q in range(Z.shape[1]):
-                            acc += Z[i, q] * Et[p, q]
-                        Ys[i, p] = acc
-                if not weighted_moments_into(X, Ys, mu, w_m, w_c, mu_s, S_s, C_s, e_s):
-                    return _failed(2, t)
-                linear_form_into(Lc, mu, mu_s, S_s, C_s, st_H[t], st_b[t], st_O[t])
-            info, ll = condition_on_measurement_into(mu, C, mu_s, S_s, C_s, y_star[t], noise_y, L_s, w_s, W_s)
-            if info != 0:
-                return _failed(3 if np.isfinite(S_s).all() else 6, t)
-            log_lik += ll
-        filt_mean[t] = mu
-        filt_cov[t] = C
-        if dyn_affine:
-            affine_moments_into(F[t], c[t], zero_xx, mu, C, mu_d, S_d, C_d)
-        else:
-            conditioned = r > 0 and condition
-            if _factor(C, Lc, Lp, have_Lp and not conditioned, dx) != 0:
-                return _failed(5, t)
-            points_into(mu, Lc, xi, X, True)
-            Xf, Uf = (Xr, Ur) if riding else (Xx, U)
-            _split(X, Xf, Uf, dx)
-            if riding:  # the rollout's row: its state and commanded action
+                K, k, S = Kc[b, t], kc[b, t], Sc[b, t]
+            lin_K[b, t] = K
+            lin_k[b, t] = k
+            lin_S[b, t] = S
+            condition_on_prior_into(m[b], P[b], K, k, S, mu[b], C[b])
+            prior_mean[b, t] = mu[b]
+            prior_cov[b, t] = C[b]
+            if stage_points:
+                if _factor(C[b], Lc[b], Lp[b], have_Lp[b], dx) != 0:
+                    status[b], step[b] = 5, t
+                    continue
+                points_into(mu[b], Lc[b], xi, X[b], True)
+                first[b] = rows
+                rows += n
+        if stage_points and rows > 0:
+            Xx, U = np.empty((rows, dx)), np.empty((rows, du))
+            for b in range(B):
+                if status[b] == 0:
+                    _split(X[b], Xx[first[b]:], U[first[b]:], dx)
+            Z = _stage(h, py_h, 1, t, Xx, U)
+            if not _shape_ok(Z, rows, E.shape[2]):
+                _fail_all(status, step, 8, t)
+        rows = 0
+        for b in range(B):  # the stage cost's update; the dynamics' points
+            if status[b] != 0:
+                continue
+            if r > 0 and condition:
+                if stage_affine:
+                    affine_moments_into(E[t], zero_r, zero_rr, mu[b], C[b], mu_s, S_s, C_s)
+                else:
+                    Et = E[t]
+                    o = first[b]
+                    for i in range(n):  # Y = Z E_t^T
+                        for p in range(r):
+                            acc = 0.0
+                            for q in range(Z.shape[1]):
+                                acc += Z[o + i, q] * Et[p, q]
+                            Ys[i, p] = acc
+                    if not weighted_moments_into(X[b], Ys, mu[b], w_m, w_c, mu_s, S_s, C_s, e_s):
+                        status[b], step[b] = 2, t
+                        continue
+                    linear_form_into(Lc[b], mu[b], mu_s, S_s, C_s, st_H[b, t], st_b[b, t], st_O[b, t])
+                info, ll = condition_on_measurement_into(mu[b], C[b], mu_s, S_s, C_s, y_star[t], noise_y[b], L_s,
+                                                         w_s, W_s)
+                if info != 0:
+                    status[b], step[b] = (3 if np.isfinite(S_s).all() else 6), t
+                    continue
+                log_lik[b] += ll
+            filt_mean[b, t] = mu[b]
+            filt_cov[b, t] = C[b]
+            if dyn_affine:
+                affine_moments_into(F[t], c[t], zero_xx, mu[b], C[b], mu_d, S_d, C_d)
+                if predict_into(mu_d, S_d, C_d, Q[t], m[b], P[b], cross[b, t], Lp[b]) != 0:
+                    status[b], step[b] = (4 if np.isfinite(P[b]).all() else 7), t + 1
+                    continue
+                have_Lp[b] = True
+            else:
+                if _factor(C[b], Lc[b], Lp[b], have_Lp[b] and not (r > 0 and condition), dx) != 0:
+                    status[b], step[b] = 5, t
+                    continue
+                points_into(mu[b], Lc[b], xi, X[b], True)
+                first[b] = rows
+                rows += n + 1 if riding[b] else n
+        if dyn_affine or rows == 0:
+            continue
+        Xx, U = np.empty((rows, dx)), np.empty((rows, du))
+        for b in range(B):
+            if status[b] != 0:
+                continue
+            o = first[b]
+            _split(X[b], Xx[o:], U[o:], dx)
+            if riding[b]:  # the rollout's row: its state and commanded action
                 for i in range(du):
-                    acc = k_r[t, i]
+                    acc = k_r[b, t, i]
                     for j in range(dx):
-                        acc += K_r[t, i, j] * x_r[t, j]
-                    u_r[t, i] = acc
-                    Uf[n, i] = acc
+                        acc += K_r[b, t, i, j] * x_r[b, t, j]
+                    u_r[b, t, i] = acc
+                    U[o + n, i] = acc
                 for j in range(dx):
-                    Xf[n, j] = x_r[t, j]
-            for i in range(Uf.shape[0]):
-                for j in range(du):
-                    Uf[i, j] = min(max(Uf[i, j], low[j]), high[j])
-            Y = _stage(f, py_f, 0, t, Xf, Uf)
-            if not _shape_ok(Y, Xf.shape[0], dx):
-                return _failed(9, t)
-            if riding:
+                    Xx[o + n, j] = x_r[b, t, j]
+        for i in range(rows):
+            for j in range(du):
+                U[i, j] = min(max(U[i, j], low[j]), high[j])
+        Y = _stage(f, py_f, 0, t, Xx, U)
+        if not _shape_ok(Y, rows, dx):
+            _fail_all(status, step, 9, t)
+        for b in range(B):  # the dynamics' moments and the prediction
+            if status[b] != 0:
+                continue
+            o = first[b]
+            if riding[b]:
                 for j in range(dx):
-                    x_r[t + 1, j] = Y[n, j]
-                    if not math.isfinite(Y[n, j]):
-                        riding = False
-            if not weighted_moments_into(X, Y, mu, w_m, w_c, mu_d, S_d, C_d, e_d):  # the points' n rows
-                return _failed(1, t)
-            linear_form_into(Lc, mu, mu_d, S_d, C_d, dyn_H[t], dyn_b[t], dyn_O[t])
-        info = predict_into(mu_d, S_d, C_d, Q[t], m, P, cross[t], Lp)
-        if info != 0:
-            return _failed(4 if np.isfinite(P).all() else 7, t + 1)
-        have_Lp = True
-    pred_mean[T] = m
-    pred_cov[T] = P
-    if rT > 0 and condition:
-        if term_affine:
-            mu_y, S_y, C_vy = affine_moments(E_T, np.zeros(rT), np.zeros((rT, rT)), m, P)
-        else:
-            X = np.empty((xi_x.shape[0], dx))
-            points_into(m, Lp, xi_x, X, True)
-            Z = _state(h_T, py_h_T, T, X)
-            if not _shape_ok(Z, X.shape[0], E_T.shape[1]):
-                return _failed(8, T)
-            Y = mmt(Z, E_T)
-            mu_y, S_y, C_vy, finite = weighted_moments(X, Y, m, w_m_x, w_c_x)
-            if not finite:
-                return _failed(2, T)
-            linear_form_into(Lp, m, mu_y, S_y, C_vy, tm_H[0], tm_b[0], tm_O[0])
-        info, ll = condition_on_measurement_into(m, P, mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha, np.zeros((rT, rT)),
-                                                 np.empty(rT), np.empty((rT, dx)))
-        if info != 0:
-            return _failed(3 if np.isfinite(S_y).all() else 6, T)
-        log_lik += ll
+                    x_r[b, t + 1, j] = Y[o + n, j]
+                    if not math.isfinite(Y[o + n, j]):
+                        riding[b] = False
+            if not weighted_moments_into(X[b], Y[o:], mu[b], w_m, w_c, mu_d, S_d, C_d, e_d):  # its n points' rows
+                status[b], step[b] = 1, t
+                continue
+            linear_form_into(Lc[b], mu[b], mu_d, S_d, C_d, dyn_H[b, t], dyn_b[b, t], dyn_O[b, t])
+            if predict_into(mu_d, S_d, C_d, Q[t], m[b], P[b], cross[b, t], Lp[b]) != 0:
+                status[b], step[b] = (4 if np.isfinite(P[b]).all() else 7), t + 1
+                continue
+            have_Lp[b] = True
+    for b in range(B):
+        if status[b] != 0:
+            continue
+        pred_mean[b, T] = m[b]
+        pred_cov[b, T] = P[b]
+        if rT > 0 and condition:
+            if term_affine:
+                mu_y, S_y, C_vy = affine_moments(E_T, np.zeros(rT), np.zeros((rT, rT)), m[b], P[b])
+            else:
+                XT = np.empty((xi_x.shape[0], dx))
+                points_into(m[b], Lp[b], xi_x, XT, True)
+                Z = _state(h_T, py_h_T, T, XT)
+                if not _shape_ok(Z, XT.shape[0], E_T.shape[1]):
+                    status[b], step[b] = 8, T
+                    continue
+                Y = mmt(Z, E_T)
+                mu_y, S_y, C_vy, finite = weighted_moments(XT, Y, m[b], w_m_x, w_c_x)
+                if not finite:
+                    status[b], step[b] = 2, T
+                    continue
+                linear_form_into(Lp[b], m[b], mu_y, S_y, C_vy, tm_H[b, 0], tm_b[b, 0], tm_O[b, 0])
+            info, ll = condition_on_measurement_into(m[b], P[b], mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha[b],
+                                                     np.zeros((rT, rT)), np.empty(rT), np.empty((rT, dx)))
+            if info != 0:
+                status[b], step[b] = (3 if np.isfinite(S_y).all() else 6), T
+                continue
+            log_lik[b] += ll
     return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, m, P),
             (lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O),
-            (x_r, u_r), log_lik, 0, 0)
+            (x_r, u_r), log_lik, status, step)
+
+
+@_jit
+def _fail_all(status, step, code, t):
+    """Every start still running fails with ``code`` at step t (a model function's output was wrong)."""
+    for b in range(status.shape[0]):
+        if status[b] == 0:
+            status[b], step[b] = code, t
 
 
 @_jit
@@ -1190,15 +1252,6 @@ def _split(X, Xx, U, dx):
             Xx[i, j] = X[i, j]
         for j in range(d - dx):
             U[i, j] = X[i, dx + j]
-
-
-@_jit
-def _failed(status, t):
-    e1 = np.empty((0,))
-    e2 = np.empty((0, 0))
-    e3 = np.empty((0, 0, 0))
-    return ((e2, e3, e2, e3, e2, e3, e3, e1, e2), (e3, e2, e3, e3, e2, e3, e3, e2, e3, e3, e2, e3), (e2, e2),
-            0.0, status, t)
 
 
 @_jit
@@ -1377,11 +1430,12 @@ def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m,
 def _sweep_signature():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
     f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
-    b, x = types.boolean, types.float64
-    return (f, f, g, a1, a2, a3, a3, a2, a1, a1,
-            b, a3, a2, a3, a2, a3, a2, a3,
-            a3, a2, a2, a1, x, a2, a1, a1, a2, a1, a1, b,
-            b, a1, a3, a2,
+    b = types.boolean
+    a4, flags = types.float64[:, :, :, ::1], types.boolean[::1]
+    return (f, f, g, a2, a3, a3, a3, a2, a1, a1,
+            flags, a4, a3, a4, a3, a4, a3, a4,
+            a3, a2, a2, a1, a1, a2, a1, a1, a2, a1, a1, b,
+            b, a2, a4, a3,
             b, b, b, b, b, b)
 
 
@@ -1538,15 +1592,17 @@ _HANDLED = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP
 def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                       E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
                       python=(False, False, False), rollout=None):
-    """Run the compiled sweep; f, h, h_T are compiled model functions, or None for an affine (or absent)
-    family or one whose ``python`` flag is set (called back from the :func:`python_functions` block; see
-    :func:`_forward_sweep` for the arguments and results); rollout: (x_r0, K_r, k_r) of the controller
-    whose noise-free rollout rides along, or None."""
+    """Run the compiled sweeps of B starts side by side; f, h, h_T are compiled model functions, or None for
+    an affine (or absent) family or one whose ``python`` flag is set (called back from the
+    :func:`python_functions` block; see :func:`_forward_sweep` for the arguments, the per-start ones with a
+    leading B axis, and the results); rollout: (x_r0 [B, dx], K_r [B, T, du, dx], k_r [B, T, du]) of the
+    controllers whose noise-free rollouts ride along, or None."""
     none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
     py_f, py_h, py_h_T = (bool(p) for p in python)
     roll = rollout is not None
-    dx, du = Q.shape[1], kc.shape[1]
-    x_r0, K_r, k_r = (np.zeros(dx), np.zeros((0, du, dx)), np.zeros((0, du))) if rollout is None else rollout
+    B, dx, du = m0.shape[0], Q.shape[1], kc.shape[2]
+    x_r0, K_r, k_r = ((np.zeros((B, dx)), np.zeros((B, 0, du, dx)), np.zeros((B, 0, du))) if rollout is None
+                      else rollout)
     return _compiled_sweep()(
         none_stage if f is None else f, none_stage if h is None else h, none_state if h_T is None else h_T,
         m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T,

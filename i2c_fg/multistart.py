@@ -87,17 +87,27 @@ class FusedRequest(NamedTuple):
     estep: EStepRequest
     rollout: RolloutRequest
 
+    @property
+    def riding(self) -> tuple:
+        """The controller whose rollout rides along the sweep: (x0, K, k)."""
+        policy, task = self.rollout.policy, self.rollout.task
+        return task.x0.mean, policy.K, policy.k
+
     def compute(self):
-        request, policy, task = self.estep, self.rollout.policy, self.rollout.task
+        request = self.estep
         try:
-            answer = estep(request.graph, request.backend, request.smoother, rollout=(task.x0.mean, policy.K, policy.k))
+            answer = estep(request.graph, request.backend, request.smoother, rollout=self.riding)
         except Exception as error:  # the next iteration's failure: it raises it there
-            return error, self.rollout.compute()
-        trajectory = answer[1].rollout
+            answer = error
+        return self.finish(answer)
+
+    def finish(self, answer):
+        """The answer from the E-step's (its rode-along rollout's cost, or the rollout computed on its own)."""
+        trajectory = None if isinstance(answer, Exception) else answer[1].rollout
         if trajectory is None:
             return answer, self.rollout.compute()
         with np.errstate(over="ignore", invalid="ignore"):
-            cost = float(summed_costs(task, trajectory[0][None], trajectory[1][None])[0])
+            cost = float(summed_costs(self.rollout.task, trajectory[0][None], trajectory[1][None])[0])
         return answer, cost if np.isfinite(cost) else float("inf")
 
 
@@ -274,39 +284,18 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
 
 
 def answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception | None]]:
-    """(answer, error) for each request of a round. Batched: plain E-steps on one backend and backward pass
-    go through :func:`i2c_fg.estep.estep_batch` together, and rollouts of one Python-stepped task and
-    measure through :func:`rollout_costs` (the same numbers as one by one, to round-off); fused requests of
-    a Python-stepped task are split into the two when more than one shares a backend and backward pass; the
-    rest, and every request when not batched, are computed on their own."""
-    fused: dict[tuple, list[int]] = {}
-    for j, request in enumerate(requests):
-        if batched and isinstance(request, FusedRequest) and not is_compiled(request.rollout.task):
-            fused.setdefault((id(request.estep.backend), request.estep.smoother), []).append(j)
-    split = [j for members in fused.values() if len(members) > 1 for j in members]
-    if not split:
-        return _answer_round(requests, batched)
-    flat = [r for j, r in enumerate(requests) if j not in split]
-    flat += [requests[j].estep for j in split] + [requests[j].rollout for j in split]
-    answers = _answer_round(flat, batched)
-    out, rest, n = [], iter(answers[:len(flat) - 2 * len(split)]), len(split)
-    halves = dict(zip(split, zip(answers[len(flat) - 2 * n:len(flat) - n], answers[len(flat) - n:])))
-    for j in range(len(requests)):
-        if j not in halves:
-            out.append(next(rest))
-            continue
-        (estep_answer, estep_error), (cost, error) = halves[j]
-        out.append((None, error) if error is not None
-                   else ((estep_answer if estep_error is None else estep_error, cost), None))
-    return out
-
-
-def _answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception | None]]:
+    """(answer, error) for each request of a round. Batched: E-steps (plain or fused with a rollout) on one
+    backend and backward pass go through :func:`i2c_fg.estep.estep_batch` together (one compiled call of
+    all the sweeps, the rollouts riding along), and rollouts of one Python-stepped task and measure through
+    :func:`rollout_costs` (the same numbers as one by one, to round-off); the rest, and every request when
+    not batched, are computed on their own."""
     out: list = [None] * len(requests)
     esteps: dict[tuple, list[int]] = {}
     rollouts: dict[tuple, list[int]] = {}
     for j, request in enumerate(requests):
-        if batched and isinstance(request, EStepRequest) and not request.terminal:
+        if batched and isinstance(request, FusedRequest):
+            esteps.setdefault((id(request.estep.backend), request.estep.smoother), []).append(j)
+        elif batched and isinstance(request, EStepRequest) and not request.terminal:
             esteps.setdefault((id(request.backend), request.smoother), []).append(j)
         elif batched and isinstance(request, RolloutRequest) and not is_compiled(request.task):
             rollouts.setdefault((id(request.task), request.measure), []).append(j)
@@ -316,10 +305,14 @@ def _answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exceptio
         if len(members) == 1:  # nothing to stack: the ordinary E-step (compiled, numpy models called back)
             out[members[0]] = _attempt(requests[members[0]].compute)
             continue
-        first = requests[members[0]]
-        answers = estep_batch([requests[j].graph for j in members], first.backend, first.smoother)
+        plain = [requests[j].estep if isinstance(requests[j], FusedRequest) else requests[j] for j in members]
+        riding = [requests[j].riding if isinstance(requests[j], FusedRequest) else None for j in members]
+        answers = estep_batch([r.graph for r in plain], plain[0].backend, plain[0].smoother, riding)
         for j, answer in zip(members, answers):
-            out[j] = (None, answer) if isinstance(answer, Exception) else (answer, None)
+            if isinstance(requests[j], FusedRequest):  # a rollout error is this iteration's, an E-step's the next
+                out[j] = _attempt(lambda j=j, answer=answer: requests[j].finish(answer))
+            else:
+                out[j] = (None, answer) if isinstance(answer, Exception) else (answer, None)
     for members in rollouts.values():
         for j, answer in zip(members, rollout_costs([requests[j] for j in members])):
             out[j] = answer
