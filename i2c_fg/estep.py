@@ -195,7 +195,7 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True, rollout=N
     its time step; a belief the compiled sweep cannot factor reruns the Python-stepped sweep, which takes
     eigen-roots). Every other graph steps in Python around the user's batched
     functions, one call per factor and step, with the same compiled kernels for the algebra
-    (:func:`forward_batch` sweeps several such graphs side by side).
+    (:func:`forward_batch` sweeps several graphs of either kind side by side).
 
     Overflow is not warned about but detected: a non-finite or indefinite covariance raises
     NumericalError at its time step.

@@ -1,10 +1,12 @@
 """Compiled (numba) kernels of the E-step: the small dense algebra of one time step, and whole sweeps.
 
 Every kernel is one step of :mod:`i2c_fg.estep` (the maths is written there) on float64 C-contiguous
-arrays. The compiled sweep (:func:`run_forward_sweep`) composes them with the model functions: numba
-ones (the built-in tasks') called directly, a user's numpy ones called back through
-:func:`python_functions`; the Python-stepped sweep of :mod:`i2c_fg.estep` (graphs of other shapes,
-multi-start's stacked calls) calls the same kernels step by step, so a step has one implementation.
+arrays. The compiled sweep (:func:`run_forward_sweep`: B graphs of one task side by side, each model
+function called once per step on all their points) composes them with the model functions: numba ones
+(the built-in tasks') called directly, a user's numpy ones called back through :func:`python_functions`;
+the Python-stepped sweep of :mod:`i2c_fg.estep` (graphs of other shapes) calls the same kernels step by
+step, so a step has one implementation. The step kernels write into work space (``*_into``; the
+allocating names are wrappers): the sweeps allocate nothing per step but the model functions' outputs.
 Failures are reported by an ``info`` code (0: fine; k > 0: the k-th leading minor of a factorisation
 failed), never by an exception, so the caller names the step and the time step. The Gauss-Newton
 baselines' Riccati sweep, box QP and line-search rollouts are here too.

@@ -17,12 +17,12 @@ Each start's fit is a coroutine (``I2C._phases``) that yields every E-step it ne
 rides along the next E-step's forward sweep). :func:`drive` answers one coroutine's requests in turn (that
 is the ordinary fit); :func:`fit_starts` advances all B coroutines to their next request, answers the
 round's requests together, and repeats until every start has returned or failed. Answering a round together
-is where the starts are batched, for models that step in Python (the user's numpy functions; a numba model
-already sweeps and rolls out compiled, start by start): the forward sweeps run side by side, one call of
-each function per step on the stacked points of all starts (:func:`i2c_fg.estep.forward_batch`), and so do
-the rollouts, one call of f per step on the B states. Both give the numbers of B separate fits (the
-functions are batched over rows). A start whose E-step or M-step fails numerically (NumericalError) is
-reported and dropped; the others go on.
+is where the starts are batched: the forward sweeps run side by side in one compiled call, one call of
+each model function per step on the stacked points of all starts, each start's monitor riding along
+(:func:`i2c_fg.estep.forward_batch`; graphs of other shapes step in Python, their calls stacked the same
+way), and the rollouts that do not ride along are stepped as one batch, one call of f per step on the B
+states. Both give the numbers of B separate fits (the functions are batched over rows). A start whose
+E-step or M-step fails numerically (NumericalError) is reported and dropped; the others go on.
 """
 
 from __future__ import annotations
@@ -221,7 +221,7 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
     """Run the starts' fit coroutines in lock step (module docstring) and return the best start's result
     with the report of every start as its ``starts`` (None when no start ran an iteration, as ``fit``).
 
-    batched: answer a round's Python-stepped sweeps and rollouts together (:func:`answer_round`). progress:
+    batched: answer a round's sweeps and rollouts together (:func:`answer_round`). progress:
     print a line per failed start and one per start at the end (the runs tag their own iteration lines).
     Raises NumericalError when every start fails (start 0's error, its result carrying the report).
     """

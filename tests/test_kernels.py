@@ -9,7 +9,7 @@ import pytest
 
 import i2c_fg as i2c
 from i2c_fg import kernels
-from i2c_fg.estep import _compiled_plan, _evaluate, _forward_steps, estep, forward
+from i2c_fg.estep import _compiled_plan, _evaluate, _forward_steps, estep, forward, forward_batch
 from i2c_fg.graph import ControlGraph
 from i2c_fg.rollout import affine_rollouts, summed_costs
 from i2c_fg.tasks import pendulum
@@ -332,3 +332,58 @@ def test_a_rollout_that_overflows_leaves_the_sweep_alone():
     assert 0 < first < 30 and np.isnan(riding.rollout[0][first + 1:]).all()  # no rows after the overflow
     with pytest.raises(ValueError, match=r"rollout must be \(x0 \[2\], K \[30, 1, 2\]"):
         forward(graph, i2c.Cubature(), rollout=(task.x0.mean, K[:3], np.zeros((30, 1))))
+
+
+def _batch_graphs(task, seeds):
+    """Graphs of one task that differ in the control prior and alpha (a multi-start's round)."""
+    base = ControlGraph.from_task(task, i2c.I2C(task).prior, alpha=0.5)
+    graphs = []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        T = task.horizon
+        prior = i2c.LinearGaussianPolicy(0.3 * rng.standard_normal((T, 1, 2)), rng.standard_normal((T, 1)),
+                                         np.broadcast_to((0.2 + rng.random()) * np.eye(1), (T, 1, 1)))
+        graphs.append(base.with_prior(prior, 0.5 + rng.random()))
+    return graphs
+
+
+@pytest.mark.parametrize("python", [False, True])
+def test_graphs_swept_side_by_side_equal_their_own_sweeps(python):
+    """B graphs in one compiled sweep (one call of f per step on all their points) give each graph's own
+    sweep, with each graph's rollout riding along."""
+    task = pendulum_task(python)
+    graphs = _batch_graphs(task, [0, 1, 2])
+    rng = np.random.default_rng(9)
+    rollouts = [(task.x0.mean, rng.standard_normal((30, 1, 2)), rng.standard_normal((30, 1))) for _ in graphs]
+    together = forward_batch(graphs, i2c.Cubature(), rollouts)
+    for graph, rollout, fwd in zip(graphs, rollouts, together):
+        alone = forward(graph, i2c.Cubature(), rollout=rollout)
+        for name in ("filtered_mean", "filtered_cov", "predicted_cov", "terminal_cov", "log_likelihood"):
+            np.testing.assert_allclose(getattr(fwd, name), getattr(alone, name), rtol=0, atol=ROUND_OFF)
+        np.testing.assert_allclose(fwd.rollout[0], alone.rollout[0], rtol=0, atol=ROUND_OFF)
+
+
+def test_a_start_that_fails_drops_out_of_the_batch_and_a_raising_call_is_retried_alone():
+    base = pendulum.make(horizon=30)
+
+    def task_with(f):
+        dyn = i2c.FunctionDynamics(f, 2, 1, noise_cov=base.dynamics.noise_cov)
+        return i2c.Task(dyn, base.cost, base.x0, base.horizon)  # no action limits: f sees the prior's actions
+
+    def nan_for_large_u(x, u):
+        y = pendulum.dynamics(x, np.clip(u, -2.0, 2.0))
+        y[np.abs(u[:, 0]) > 100.0] = np.nan
+        return y
+
+    def raises_for_large_u(x, u):
+        if np.abs(u).max() > 100.0:
+            raise ArithmeticError("u out of range")
+        return pendulum.dynamics(x, np.clip(u, -2.0, 2.0))
+
+    for f, failure in ((nan_for_large_u, i2c.NumericalError), (raises_for_large_u, ArithmeticError)):
+        graphs = _batch_graphs(task_with(f), [0, 1])
+        huge = graphs[1].control.policy
+        graphs[1] = graphs[1].with_prior(i2c.LinearGaussianPolicy(huge.K, huge.k + 1e3, huge.cov), graphs[1].alpha)
+        fine, failed = forward_batch(graphs, i2c.Cubature())
+        assert isinstance(failed, failure)
+        np.testing.assert_array_equal(fine.filtered_cov, forward(graphs[0], i2c.Cubature()).filtered_cov)
