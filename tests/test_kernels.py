@@ -387,3 +387,30 @@ def test_a_start_that_fails_drops_out_of_the_batch_and_a_raising_call_is_retried
         fine, failed = forward_batch(graphs, i2c.Cubature())
         assert isinstance(failed, failure)
         np.testing.assert_array_equal(fine.filtered_cov, forward(graphs[0], i2c.Cubature()).filtered_cov)
+
+
+@pytest.mark.parametrize("n", [kernels.BLAS_POINTS - 1, kernels.BLAS_POINTS])
+def test_point_kernels_on_either_side_of_the_blas_size_equal_numpy(n):
+    """Below BLAS_POINTS the point products are loops, from it on BLAS: both equal the plain formulas."""
+    rng = np.random.default_rng(n)
+    d, dy = 5, 4
+    A = rng.standard_normal((d, d))
+    L = np.linalg.cholesky(A @ A.T + np.eye(d))
+    m, xi = rng.standard_normal(d), rng.standard_normal((n, d))
+    w = rng.random(n)
+    w /= w.sum()
+    X = np.empty((n, d))
+    kernels.points_into(m, L, xi, X, True)
+    np.testing.assert_allclose(X, m + xi @ L.T, rtol=0, atol=ROUND_OFF)
+    Z, E = rng.standard_normal((n, 6)), rng.standard_normal((dy, 6))
+    Y = np.empty((n, dy))
+    kernels.times_transpose_into(Z, E, Y)
+    np.testing.assert_allclose(Y, Z @ E.T, rtol=0, atol=ROUND_OFF)
+    mu, S, C, finite = kernels.weighted_moments(X, Y, m, w, w)
+    e = Y - w @ Y
+    np.testing.assert_allclose(mu, w @ Y, rtol=0, atol=ROUND_OFF)
+    np.testing.assert_allclose(S, (w[:, None] * e).T @ e, rtol=0, atol=ROUND_OFF)
+    np.testing.assert_allclose(C, (w[:, None] * (X - m)).T @ e, rtol=0, atol=ROUND_OFF)
+    assert finite and np.array_equal(S, S.T)
+    Y[n // 2, 1] = np.nan
+    assert not kernels.weighted_moments(X, Y, m, w, w)[3]
