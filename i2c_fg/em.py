@@ -194,9 +194,9 @@ CONTROLLERS: dict[str, Callable[[Posterior, object], object]] = {
 
 class History(NamedTuple):
     """One entry per iteration: the alpha its E-step used, the expected (planned) cost under its posterior,
-    log p(z* | alpha), the wall time of the iteration (s: its M-step, its rollout and the E-step that
-    follows it, with which the rollout rides; the first iteration also its own E-step, and the last one
-    whose E-step no iteration follows its own rollout alone); for covariance control the beta its terminal
+    log p(z* | alpha), the wall time of the iteration (s: its M-step, its rollout and the next iteration's
+    E-step, computed together as the rollout rides along that sweep; the first iteration also counts its own
+    E-step, one that no iteration follows its rollout alone); for covariance control the beta its terminal
     distribution used and terminal_kl, KL(closed-loop x_T || target) of its posterior controller (NaN
     without a terminal distribution); rollout_cost, the noise-free rollout cost of its posterior controller's
     mean from the mean x_0 (what the plan achieves; the planned cost can sit below the true optimum); phase,
