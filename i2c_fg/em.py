@@ -374,8 +374,9 @@ class I2C:
 
     def _phases(self, run: _Run, iterations: int, refine: int, polish: int, tol: float | None):
         """The phases of ``fit`` as a coroutine: it yields every E-step and rollout cost it needs (an
-        :class:`~i2c_fg.multistart.EStepRequest` or :class:`~i2c_fg.multistart.RolloutRequest`), is sent back
-        the answer or thrown its error, and returns the result (:func:`~i2c_fg.multistart.drive` runs it)."""
+        :class:`~i2c_fg.multistart.EStepRequest`, a :class:`~i2c_fg.multistart.RolloutRequest` or the two as
+        a :class:`~i2c_fg.multistart.FusedRequest`), is sent back the answer or thrown its error, and
+        returns the result (:func:`~i2c_fg.multistart.drive` runs it)."""
         try:
             alpha = self.alpha_update.start(self.alpha, self.graph.with_prior(self.prior, self.alpha), self.backend)
         except (NumericalError, np.linalg.LinAlgError) as error:

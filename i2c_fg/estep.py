@@ -534,7 +534,7 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
     messages, rec, (x_r, u_r), log_lik, status, step = out
     results: list = []
     for b, g in enumerate(graphs):
-        if status[b] == 5 and plan.python is not None:  # a belief the compiled sweep cannot factor:
+        if status[b] == 5:  # a belief the compiled sweep cannot factor (a singular one):
             results.append(_attempt(lambda g=g: _evaluate(_forward_steps(g, backend, condition))))  # eigen-roots
         elif status[b] != 0:
             results.append(_sweep_failure(status[b], step[b], T))

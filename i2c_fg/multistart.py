@@ -82,7 +82,9 @@ class FusedRequest(NamedTuple):
     call of f, :func:`i2c_fg.estep.forward`), so the monitor costs no calls of f of its own; elsewhere the
     two are computed one after the other. The answer is (the E-step's (posterior, forward messages), or
     the exception it raised: it belongs to the next iteration; the rollout cost, as ``rollout.compute()``
-    gives it, to round-off: non-finite is inf)."""
+    gives it, to round-off: non-finite is inf). The rollout's measure is taken to be the noise-free rollout
+    cost of the policy's mean (EM's monitor): a rode-along trajectory is costed by
+    :func:`~i2c_fg.rollout.summed_costs`."""
 
     estep: EStepRequest
     rollout: RolloutRequest
@@ -96,7 +98,8 @@ class FusedRequest(NamedTuple):
     def compute(self):
         request = self.estep
         try:
-            answer = estep(request.graph, request.backend, request.smoother, rollout=self.riding)
+            answer = (request.compute() if request.terminal  # covariance control's E-step: nothing rides along
+                      else estep(request.graph, request.backend, request.smoother, rollout=self.riding))
         except Exception as error:  # the next iteration's failure: it raises it there
             answer = error
         return self.finish(answer)
@@ -118,9 +121,10 @@ class Starts(NamedTuple):
     each start's result (inf for a start that failed or ran no iteration); best: the index of the
     returned result; results: each start's I2CResult (None when it failed: see errors); errors: the
     NumericalError of each failed start (None otherwise; its ``result`` holds the start's best iterate);
-    time [R] and active [R]: the wall time (s) of each lock-step iteration (an E-step, M-step and rollout
-    of every start still running) and how many starts it served. (Each start's own ``history.time``
-    spans its iteration in lock step, the other starts' work in that round included.)
+    time [R] and active [R]: the wall time (s) of each lock-step round that computes E-steps (an E-step,
+    M-step and rollout of every start still running: each round's rollouts ride along the next E-steps)
+    and how many starts it served. (Each start's own ``history.time`` spans its iteration in lock step, the
+    other starts' work in that round included.)
     """
 
     priors: tuple[LinearGaussianPolicy, ...]
@@ -258,7 +262,7 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
         estep_round = any(isinstance(r, (EStepRequest, FusedRequest)) for r in requests)
         for b, (answer, error) in zip(live, answer_round(requests, batched)):
             advance(b, answer, error)
-        if estep_round or not times:  # an iteration starts with the E-steps (its rollouts follow)
+        if estep_round or not times:  # a round of E-steps (the previous iteration's rollouts ride along them)
             times.append(0.0)
             active.append(len(live))
         times[-1] += time.perf_counter() - started
@@ -293,7 +297,7 @@ def answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception
     esteps: dict[tuple, list[int]] = {}
     rollouts: dict[tuple, list[int]] = {}
     for j, request in enumerate(requests):
-        if batched and isinstance(request, FusedRequest):
+        if batched and isinstance(request, FusedRequest) and not request.estep.terminal:
             esteps.setdefault((id(request.estep.backend), request.estep.smoother), []).append(j)
         elif batched and isinstance(request, EStepRequest) and not request.terminal:
             esteps.setdefault((id(request.backend), request.smoother), []).append(j)

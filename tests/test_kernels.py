@@ -414,3 +414,19 @@ def test_point_kernels_on_either_side_of_the_blas_size_equal_numpy(n):
     assert finite and np.array_equal(S, S.T)
     Y[n // 2, 1] = np.nan
     assert not kernels.weighted_moments(X, Y, m, w, w)[3]
+
+
+@pytest.mark.parametrize("python", [False, True])
+def test_a_belief_the_compiled_sweep_cannot_factor_is_handed_to_the_python_stepped_sweep(python):
+    """A prior gain of 1e300 makes the first belief over [x; u] non-finite: the compiled sweep's Cholesky
+    fails and the Python-stepped sweep (eigen-roots) takes over, for numba and numpy models alike, and names
+    the cause (the cost's features are non-finite at the points), as it did before the compiled sweep."""
+    task = pendulum_task(python)
+    prior = i2c.LinearGaussianPolicy(np.full((30, 1, 2), 1e300), np.zeros((30, 1)),
+                                     np.broadcast_to(0.3 * np.eye(1), (30, 1, 1)))
+    graph = ControlGraph.from_task(task, prior, alpha=0.8)
+    with pytest.raises(i2c.NumericalError, match=r"cost factor: function returned non-finite values") as caught:
+        forward(graph, i2c.Cubature())
+    assert caught.value.time_step == 0
+    with pytest.raises(i2c.NumericalError, match=r"cost factor: function returned non-finite values"):
+        _evaluate(_forward_steps(graph, i2c.Cubature(), True))

@@ -221,3 +221,58 @@ def test_the_module_default_spread_is_used():
     drawn = i2c.I2C(task, starts=2, seed=0).starts[1].k - base.k
     scaled = i2c.I2C(task, starts=2, seed=0, spread=multistart.SPREAD).starts[1].k - base.k
     np.testing.assert_array_equal(drawn, scaled)
+
+
+def _answer_summary(request, answer):
+    """A request's answer as numbers (and an exception as its type and message)."""
+    def named(e):
+        return (type(e).__name__, str(e))
+    value, error = answer
+    if error is not None:
+        return ("error", *named(error))
+    if isinstance(request, multistart.FusedRequest):
+        first, cost = value
+        return ("fused", named(first) if isinstance(first, Exception) else first[0].total_cost, cost)
+    if isinstance(request, multistart.EStepRequest):
+        return ("estep", value[0].total_cost)
+    return ("rollout", value)
+
+
+def test_a_batched_round_answers_every_request_as_it_would_alone():
+    """A round mixing fused requests (one whose E-step fails, one whose monitor overflows, one on another
+    backward pass), a plain E-step and a plain rollout: the batched answers are each request's own."""
+    from i2c_fg.em import _rollout_cost
+    from i2c_fg.graph import ControlGraph
+
+    task = numpy_pendulum(horizon=30)
+    rng = np.random.default_rng(0)
+
+    def prior(K, k):
+        return i2c.LinearGaussianPolicy(K, k, np.broadcast_to(0.3 * np.eye(1), (30, 1, 1)))
+
+    good, other = (prior(0.3 * rng.standard_normal((30, 1, 2)), rng.standard_normal((30, 1))) for _ in range(2))
+    failing = prior(np.full((30, 1, 2), 1e300), np.zeros((30, 1)))  # its sweep overflows at step 0
+    overflowing = prior(np.zeros((30, 1, 2)), np.full((30, 1), 1e300))  # its commanded u^2 overflows the cost
+    cubature = i2c.Cubature()
+
+    def estep(policy, smoother="information"):
+        return multistart.EStepRequest(ControlGraph.from_task(task, policy, 0.8), cubature, smoother)
+
+    def monitor(policy):
+        return multistart.RolloutRequest(task, policy, _rollout_cost)
+
+    requests = [multistart.FusedRequest(estep(good), monitor(other)), monitor(good),
+                multistart.FusedRequest(estep(failing), monitor(good)), estep(other),
+                multistart.FusedRequest(estep(other), monitor(overflowing)),
+                multistart.FusedRequest(estep(good, "rts"), monitor(good))]
+    alone = [_answer_summary(r, multistart._attempt(r.compute)) for r in requests]
+    assert alone[2][0] == "fused" and alone[2][1][0] == "NumericalError"  # the failure is the E-step's
+    assert alone[4][2] == np.inf
+    together = [_answer_summary(r, a) for r, a in zip(requests, multistart.answer_round(requests, batched=True))]
+    for mine, own in zip(together, alone):
+        assert mine[0] == own[0]
+        for a, b in zip(mine[1:], own[1:]):
+            if isinstance(a, tuple):
+                assert a == b
+            else:
+                np.testing.assert_allclose(a, b, rtol=ROUND_OFF)
