@@ -478,8 +478,9 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
     side by side (one call of each model function per step on every graph's points, a numpy model's
     included: :func:`i2c_fg.kernels.run_forward_sweep`): for each graph its Forward or the exception its
     sweep raised. rollouts: for each graph None or (x0, K, k) of a controller whose rollout rides along
-    (:func:`forward`; all None or none). When a stacked call of a Python model raises, each graph is swept
-    on its own, so that a failure is its own graph's."""
+    (:func:`forward`; all None or none). When a stacked call of a model function raises (or a numba one
+    returns the wrong shape, its way of raising), each graph is swept on its own, so that a failure is its
+    own graph's."""
     graph = graphs[0]
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     B = len(graphs)
@@ -534,7 +535,9 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
     messages, rec, (x_r, u_r), log_lik, status, step = out
     results: list = []
     for b, g in enumerate(graphs):
-        if status[b] == 5:  # a belief the compiled sweep cannot factor (a singular one):
+        if B > 1 and status[b] in (8, 9):  # a model function raised (numba) or returned a wrong shape for the
+            results.append(_attempt_forward(g, plan, condition, backend, rollouts[b]))  # stack: each on its own
+        elif status[b] == 5:  # a belief the compiled sweep cannot factor (a singular one):
             results.append(_attempt(lambda g=g: _evaluate(_forward_steps(g, backend, condition))))  # eigen-roots
         elif status[b] != 0:
             results.append(_sweep_failure(status[b], step[b], T))
@@ -841,8 +844,8 @@ def forward_batch(graphs, backend=None, rollouts=None) -> list:
             try:
                 swept = _compiled_forwards([graphs[j] for j in members], plan, True, backend,
                                            [rollouts[j] for j in members])
-            except Exception as error:
-                swept = [error] * len(members)
+            except Exception:  # one member's (a rollout of the wrong shape): each on its own
+                swept = [_attempt_forward(graphs[j], plan, True, backend, rollouts[j]) for j in members]
             for j, answer in zip(members, swept):
                 out[j] = answer
         while requests:

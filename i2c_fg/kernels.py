@@ -1,8 +1,8 @@
 """Compiled (numba) kernels of the E-step: the small dense algebra of one time step, and whole sweeps.
 
 Every kernel is one step of :mod:`i2c_fg.estep` (the maths is written there) on float64 C-contiguous
-arrays. The compiled sweep (:func:`run_forward_sweep`: B graphs of one task side by side, each model
-function called once per step on all their points) composes them with the model functions: numba ones
+arrays. The compiled sweep (:func:`run_forward_sweep`: B graphs of one task side by side, f and h called
+once per step on all their points) composes them with the model functions: numba ones
 (the built-in tasks') called directly, a user's numpy ones called back through :func:`python_functions`;
 the Python-stepped sweep of :mod:`i2c_fg.estep` (graphs of other shapes) calls the same kernels step by
 step, so a step has one implementation. The step kernels write into work space (``*_into``; the
@@ -1042,8 +1042,8 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                    roll, x_r0, K_r, k_r,
                    dyn_affine, stage_affine, term_affine, py_f, py_h, py_h_T):
     """The forward sweeps of :func:`i2c_fg.estep.forward` for B graphs of the standard shape that share every
-    family but x_0's prior, the control prior and alpha, side by side: each model function is called once
-    per step on the stacked points of every start (B = 1: one sweep). Per graph: x_0's prior (m0 [B, dx],
+    family but x_0's prior, the control prior and alpha, side by side: f and h are called once per step on
+    the stacked points of every start (B = 1: one sweep; h_T once per start). Per graph: x_0's prior (m0 [B, dx],
     P0 [B, dx, dx]); the control prior (expert mixture when ``expert[b]``, else the affine (Kc, kc, Sc)
     [B, T, ...]); the stage cost y*_t = E_t h(x, u) + N(0, I / alpha[b]) (E_t tau when ``stage_affine``;
     skipped when E has no rows); the dynamics f(x, clip(u, low, high)) + N(0, Q_t) (F_t tau + c_t when

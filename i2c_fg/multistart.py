@@ -296,6 +296,7 @@ def answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception
     out: list = [None] * len(requests)
     esteps: dict[tuple, list[int]] = {}
     rollouts: dict[tuple, list[int]] = {}
+    separate: dict[int, Any] = {}  # fused requests whose rollout did not ride along: their E-step's answer
     for j, request in enumerate(requests):
         if batched and isinstance(request, FusedRequest) and not request.estep.terminal:
             esteps.setdefault((id(request.estep.backend), request.estep.smoother), []).append(j)
@@ -313,13 +314,20 @@ def answer_round(requests: Sequence, batched: bool) -> list[tuple[Any, Exception
         riding = [requests[j].riding if isinstance(requests[j], FusedRequest) else None for j in members]
         answers = estep_batch([r.graph for r in plain], plain[0].backend, plain[0].smoother, riding)
         for j, answer in zip(members, answers):
-            if isinstance(requests[j], FusedRequest):  # a rollout error is this iteration's, an E-step's the next
-                out[j] = _attempt(lambda j=j, answer=answer: requests[j].finish(answer))
-            else:
+            if not isinstance(requests[j], FusedRequest):
                 out[j] = (None, answer) if isinstance(answer, Exception) else (answer, None)
+            elif isinstance(answer, Exception) or answer[1].rollout is None:  # nothing rode: a rollout of its own,
+                separate[j] = answer  # stepped below with the others of its task
+                if not is_compiled(requests[j].rollout.task):
+                    rollouts.setdefault((id(requests[j].rollout.task), requests[j].rollout.measure), []).append(j)
+                else:
+                    out[j] = _attempt(lambda j=j, answer=answer: requests[j].finish(answer))
+            else:  # a rollout error is this iteration's, an E-step's the next
+                out[j] = _attempt(lambda j=j, answer=answer: requests[j].finish(answer))
     for members in rollouts.values():
-        for j, answer in zip(members, rollout_costs([requests[j] for j in members])):
-            out[j] = answer
+        alone = [requests[j].rollout if j in separate else requests[j] for j in members]
+        for j, (cost, error) in zip(members, rollout_costs(alone)):
+            out[j] = ((separate[j], cost), None) if j in separate and error is None else (cost, error)
     return out
 
 

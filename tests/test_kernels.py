@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numba as nb
 import numpy as np
 import pytest
 
@@ -363,6 +364,32 @@ def test_graphs_swept_side_by_side_equal_their_own_sweeps(python):
         np.testing.assert_allclose(fwd.rollout[0], alone.rollout[0], rtol=0, atol=ROUND_OFF)
 
 
+def test_a_start_that_fails_mid_sweep_drops_out_and_the_others_rows_stay_theirs():
+    """The first of three starts overflows at a later step (its rows come back NaN): the starts after it,
+    whose rows in the stacked calls shift when it drops out, still equal their own sweeps and rollouts."""
+    base = pendulum.make(horizon=30)
+
+    def f(x, u):  # a double integrator whose velocity above 3 is not defined
+        y = np.stack([x[:, 0] + 0.05 * x[:, 1], x[:, 1] + 0.05 * u[:, 0]], axis=1)
+        y[np.abs(y[:, 1]) > 3.0] = np.nan
+        return y
+
+    task = i2c.Task(i2c.FunctionDynamics(f, 2, 1, noise_cov=base.dynamics.noise_cov), base.cost, base.x0, 30)
+    graphs = _batch_graphs(task, [0, 1, 2])
+    pushed = graphs[0].control.policy
+    graphs[0] = graphs[0].with_prior(i2c.LinearGaussianPolicy(pushed.K * 0, pushed.k * 0 + 10.0, pushed.cov),
+                                     graphs[0].alpha)
+    rng = np.random.default_rng(4)
+    rollouts = [(task.x0.mean, 0.1 * rng.standard_normal((30, 1, 2)), 0.1 * rng.standard_normal((30, 1)))
+                for _ in graphs]
+    failed, *fine = forward_batch(graphs, i2c.Cubature(), rollouts)
+    assert isinstance(failed, i2c.NumericalError) and 3 <= failed.time_step < 30
+    for graph, rollout, fwd in zip(graphs[1:], rollouts[1:], fine):
+        alone = forward(graph, i2c.Cubature(), rollout=rollout)
+        np.testing.assert_array_equal(fwd.filtered_cov, alone.filtered_cov)
+        np.testing.assert_array_equal(fwd.rollout[0], alone.rollout[0])
+
+
 def test_a_start_that_fails_drops_out_of_the_batch_and_a_raising_call_is_retried_alone():
     base = pendulum.make(horizon=30)
 
@@ -430,3 +457,26 @@ def test_a_belief_the_compiled_sweep_cannot_factor_is_handed_to_the_python_stepp
     assert caught.value.time_step == 0
     with pytest.raises(i2c.NumericalError, match=r"cost factor: function returned non-finite values"):
         _evaluate(_forward_steps(graph, i2c.Cubature(), True))
+
+
+@nb.njit(cache=True)
+def _raises_for_large_u(x, u):
+    if np.abs(u).max() > 100.0:
+        raise ValueError("u out of range")
+    return pendulum.dynamics(x, u)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # numba reports what it swallowed
+def test_a_numba_model_that_raises_for_one_start_fails_that_start_only():
+    """A numba function that raises inside the stacked call cannot say for which rows: the batch is swept
+    again graph by graph, so only the start whose points raised fails."""
+    base = pendulum.make(horizon=30)
+    task = i2c.Task(i2c.FunctionDynamics(_raises_for_large_u, 2, 1, noise_cov=base.dynamics.noise_cov), base.cost,
+                    base.x0, 30)
+    graphs = _batch_graphs(task, [0, 1, 2])
+    huge = graphs[2].control.policy
+    graphs[2] = graphs[2].with_prior(i2c.LinearGaussianPolicy(huge.K, huge.k + 1e3, huge.cov), graphs[2].alpha)
+    *fine, failed = forward_batch(graphs, i2c.Cubature())
+    assert isinstance(failed, i2c.NumericalError) and "wrong shape (or raised inside numba)" in str(failed)
+    for graph, fwd in zip(graphs, fine):
+        np.testing.assert_array_equal(fwd.filtered_cov, forward(graph, i2c.Cubature()).filtered_cov)

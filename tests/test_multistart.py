@@ -238,9 +238,13 @@ def _answer_summary(request, answer):
     return ("rollout", value)
 
 
-def test_a_batched_round_answers_every_request_as_it_would_alone():
+@pytest.mark.parametrize("backend", ["cubature", "linearize"])
+def test_a_batched_round_answers_every_request_as_it_would_alone(backend, monkeypatch):
     """A round mixing fused requests (one whose E-step fails, one whose monitor overflows, one on another
-    backward pass), a plain E-step and a plain rollout: the batched answers are each request's own."""
+    backward pass), a plain E-step and a plain rollout: the batched answers are each request's own (with
+    cubature the sweeps run as one compiled call; linearised, they step in Python and the monitors that
+    could not ride along are rolled out as one batch)."""
+    from i2c_fg import kernels
     from i2c_fg.em import _rollout_cost
     from i2c_fg.graph import ControlGraph
 
@@ -253,10 +257,11 @@ def test_a_batched_round_answers_every_request_as_it_would_alone():
     good, other = (prior(0.3 * rng.standard_normal((30, 1, 2)), rng.standard_normal((30, 1))) for _ in range(2))
     failing = prior(np.full((30, 1, 2), 1e300), np.zeros((30, 1)))  # its sweep overflows at step 0
     overflowing = prior(np.zeros((30, 1, 2)), np.full((30, 1), 1e300))  # its commanded u^2 overflows the cost
-    cubature = i2c.Cubature()
+    inference = i2c.Cubature() if backend == "cubature" else i2c.Linearize()
+    base = ControlGraph.from_task(task, good, 0.8)  # the starts' graphs share every family but the prior
 
     def estep(policy, smoother="information"):
-        return multistart.EStepRequest(ControlGraph.from_task(task, policy, 0.8), cubature, smoother)
+        return multistart.EStepRequest(base.with_prior(policy, 0.8), inference, smoother)
 
     def monitor(policy):
         return multistart.RolloutRequest(task, policy, _rollout_cost)
@@ -268,7 +273,13 @@ def test_a_batched_round_answers_every_request_as_it_would_alone():
     alone = [_answer_summary(r, multistart._attempt(r.compute)) for r in requests]
     assert alone[2][0] == "fused" and alone[2][1][0] == "NumericalError"  # the failure is the E-step's
     assert alone[4][2] == np.inf
+    widths = []
+    sweep = kernels.run_forward_sweep
+    monkeypatch.setattr(kernels, "run_forward_sweep", lambda *a, **k: widths.append(a[3].shape[0]) or sweep(*a, **k))
     together = [_answer_summary(r, a) for r, a in zip(requests, multistart.answer_round(requests, batched=True))]
+    # with cubature the three fused requests on the information pass sweep as one call (the plain E-step,
+    # with no rollout to ride, and the RTS one go on their own); linearised, nothing sweeps compiled
+    assert sorted(widths) == ([1, 1, 3] if backend == "cubature" else [])
     for mine, own in zip(together, alone):
         assert mine[0] == own[0]
         for a, b in zip(mine[1:], own[1:]):
