@@ -11,11 +11,10 @@ of this project: measured side by side with i2c_fg on this machine class on 2026
 thread, 44.7 / 254 / 186 ms per cubature iteration). Then Gauss-Hermite(4) on the double cart-pole
 (16,384 points per step) with the peak resident memory of the process that runs it (the library and
 numba included), the linear E-step per time step at dx = 4, du = 2, T = 1000, the first-call compile
-time (empty numba cache vs. loaded from it), and multi-start:
-the median wall time of one lock-step EM iteration of all B = 1, 8, 32 starts (``I2C(task, starts=B)``)
-on the pendulum and the double cart-pole, with the built-in numba models (each start's sweep and rollout
-compiled, start by start) and with the numpy models, batched (one call of f per step on all starts'
-points) and one by one.
+time (empty numba cache vs. loaded from it), and multi-start: the median wall time of one lock-step EM
+iteration of all B = 1, 8, 32 starts (``I2C(task, starts=B)``) on the pendulum and the double cart-pole,
+with the built-in numba models and with the numpy models, batched (the starts swept in one compiled call,
+each model function called once per step on all their points) and one by one.
 
     python benchmarks/speed.py [--iterations N] [--skip-gh] [--multistart-iterations N] [--multistart-only]
 """
