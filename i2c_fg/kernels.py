@@ -85,16 +85,9 @@ def mm(A, B):
 
 @_jit
 def mmt(A, B):
-    """A [n, k] B^T for B [m, k]."""
-    n, kk = A.shape
-    m = B.shape[0]
-    X = np.empty((n, m))
-    for i in range(n):
-        for j in range(m):
-            s = 0.0
-            for k in range(kk):
-                s += A[i, k] * B[j, k]
-            X[i, j] = s
+    """A [n, k] B^T for B [m, k] (:func:`times_transpose_into`)."""
+    X = np.empty((A.shape[0], B.shape[0]))
+    times_transpose_into(A, B, X)
     return X
 
 
@@ -200,20 +193,6 @@ def solve_lower(L, B):
 
 
 @_jit
-def solve_upper(R, B):
-    """R^-1 B for upper-triangular R [n, n], B [n, m]."""
-    n, m = B.shape
-    X = np.empty((n, m))
-    for c in range(m):
-        for i in range(n - 1, -1, -1):
-            s = B[i, c]
-            for k in range(i + 1, n):
-                s -= R[i, k] * X[k, c]
-            X[i, c] = s / R[i, i]
-    return X
-
-
-@_jit
 def cho_solve(L, B):
     """S^-1 B from the lower Cholesky factor L of S (L^-T L^-1 B, L^T read off L)."""
     X = solve_lower(L, B)
@@ -279,12 +258,11 @@ def whitening_stack(S):
     1 + the first step whose S_t is not positive definite (0: none)."""
     T, n = S.shape[0], S.shape[1]
     W = np.zeros((T, n, n))
-    eye = np.eye(n)
+    L = np.zeros((n, n))
     for t in range(T):
-        L, info = cholesky(S[t])
-        if info != 0:
+        if cholesky_into(S[t], L, 0) != 0:
             return W, t + 1
-        W[t] = solve_lower(L, eye)
+        _lower_inverse(L, W[t])
     return W, 0
 
 
@@ -828,7 +806,8 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
     for i in range(dx):
         if R0[i, i] == 0.0:
             return (np.empty((T, d)), np.empty((T, d, d)), np.empty(dx), np.empty((dx, dx)), K, k, Spi, -1)
-    R0_inv = solve_upper(np.ascontiguousarray(R0[:dx, :dx]), np.eye(dx))
+    R0_inv = np.zeros((dx, dx))
+    _upper_inverse(R0[:dx, :dx], R0_inv)
     s = mv(R0_inv, R0[:dx, dx])
     S = symmetrize(mmt(R0_inv, R0_inv))
     mean = np.empty((T, d))
