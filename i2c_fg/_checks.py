@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from . import kernels
+
 #: Relative tolerance for the symmetry check ``|M - M^T| <= tol * max(1, |M|)``.
 SYMMETRY_TOL = 1e-9
 #: Relative tolerance below zero tolerated for the smallest eigenvalue of a PSD matrix.
@@ -67,6 +69,9 @@ def symmetric_psd(name: str, matrix: np.ndarray, definite: bool) -> np.ndarray:
         raise ValueError(f"{name} must be symmetric, got max |M - M^T| = {asym:.3g}")
     if matrix.shape[-1] == 0:
         return matrix
+    n = matrix.shape[-1]
+    if kernels.definite_stack(np.ascontiguousarray(matrix.reshape(-1, n, n), dtype=np.float64)) == 0:
+        return matrix  # every Cholesky factorisation succeeded: positive definite (the eigenvalues only to report)
     eig_min = float(np.min(np.linalg.eigvalsh(matrix)))
     if definite and eig_min <= 0.0:
         kind = "positive definite"

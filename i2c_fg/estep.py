@@ -263,19 +263,20 @@ def _point_moments(g, mean: np.ndarray, cov: np.ndarray, rule, dim_y: int, what:
     A coroutine: it yields ``(key, g, X)`` for the one call of g on the points and is sent g(X)
     (:func:`_evaluate` makes the call; :func:`forward_batch` stacks the calls of several sweeps)."""
     xi, w_m, w_c = rule
-    X, info = kernels.sigma_points(mean, cov, xi)
+    R, info = kernels.cholesky(cov)
     if info != 0:
         try:
-            X = kernels.points_from_root(mean, sqrt_cov(cov), xi)
+            R = np.ascontiguousarray(sqrt_cov(cov))
         except NumericalError as error:
             raise NumericalError(f"{what} factor: {error.detail}", time_step=t) from None
+    X = kernels.points_from_root(mean, R, xi)
     Y = yield key, g, X
     if not (isinstance(Y, np.ndarray) and Y.dtype == np.float64 and Y.flags.c_contiguous):
         Y = np.ascontiguousarray(Y, dtype=np.float64)
     if Y.shape != (X.shape[0], dim_y):
         raise NumericalError(f"{what} factor: function returned shape {list(Y.shape)} for {X.shape[0]} points, "
                              f"expected [{X.shape[0]}, {dim_y}]", time_step=t)
-    mu_y, S_y, C_vy, finite = kernels.weighted_moments(X, Y, mean, w_m, w_c)
+    mu_y, S_y, C_vy, finite = kernels.weighted_moments(R, xi, Y, w_m, w_c)
     if not finite:
         raise NumericalError(f"{what} factor: function returned non-finite values at "
                              f"{int(np.sum(~np.isfinite(Y).all(1)))} of {X.shape[0]} points", time_step=t)

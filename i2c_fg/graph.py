@@ -11,6 +11,7 @@ Adding a kind of factor is adding a family here; the sweep does not change.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import gtsam
@@ -52,11 +53,6 @@ class ControlGraph:
                 raise ValueError(f"a control graph needs exactly one {kind} family, got {kinds.count(kind)}")
         order = sorted(range(len(self.factors)), key=lambda i: KIND_ORDER.index(kinds[i]))
         object.__setattr__(self, "factors", tuple(self.factors[i] for i in order))
-        at = [[] for _ in range(self.horizon + 1)]
-        for i, f in enumerate(self.factors):
-            for t in f.steps:
-                at[t].append(i)
-        object.__setattr__(self, "_at", tuple(tuple(a) for a in at))
 
     @classmethod
     def from_task(cls, task, prior, alpha: float, stochastic: bool = True) -> ControlGraph:
@@ -101,7 +97,17 @@ class ControlGraph:
 
     def at(self, t: int) -> tuple[int, ...]:
         """Indices of the families with a factor at step t, in visiting order."""
-        return self._at[t]
+        return self._steps[t]
+
+    @functools.cached_property
+    def _steps(self) -> tuple[tuple[int, ...], ...]:
+        """For each step the families with a factor at it (formed on first use: the compiled sweep never
+        asks, and EM builds a graph per iteration)."""
+        at = [[] for _ in range(self.horizon + 1)]
+        for i, f in enumerate(self.factors):
+            for t in f.steps:
+                at[t].append(i)
+        return tuple(tuple(a) for a in at)
 
     def family(self, kind: str):
         """The single family of a kind that has exactly one (initial, control, dynamics)."""

@@ -253,6 +253,18 @@ def qr_into(A, nrow, lead, top):
 
 
 @_jit
+def definite_stack(S):
+    """1 + the first matrix of a stack of symmetric matrices S [N, n, n] (their lower triangles read) whose
+    Cholesky factorisation fails, or 0 when every one is positive definite."""
+    N, n = S.shape[0], S.shape[1]
+    L = np.zeros((n, n))
+    for t in range(N):
+        if cholesky_into(S[t], L, 0) != 0:
+            return t + 1
+    return 0
+
+
+@_jit
 def whitening_stack(S):
     """W_t = chol(S_t)^-1 (lower triangular) for a stack of symmetric matrices [T, n, n]: (W, info), info =
     1 + the first step whose S_t is not positive definite (0: none)."""
@@ -358,16 +370,6 @@ def expert_gaussian(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten):
 
 
 @_jit
-def sigma_points(m, P, xi):
-    """Points m + L xi_i [n, d] with P = L L^T (Cholesky): (points, info); info > 0: P is not positive
-    definite (the caller then takes an eigen-root)."""
-    L, info = cholesky(P)
-    X = np.empty(xi.shape)
-    points_into(m, L, xi, X, True)
-    return X, info
-
-
-@_jit
 def points_from_root(m, L, xi):
     """m + L xi_i for unit points xi [n, d]: [n, d]."""
     X = np.empty(xi.shape)
@@ -377,7 +379,8 @@ def points_from_root(m, L, xi):
 
 @_jit
 def points_into(m, L, xi, X, lower):
-    """m + L xi_i into X [n, d]; ``lower``: L is lower triangular (row a reads columns <= a only)."""
+    """m + L xi_i into X [n, d]; ``lower``: L is lower triangular (column b has rows >= b only). The unit
+    points' zero coordinates are skipped: a cubature or unscented point has one, so it costs O(d)."""
     n, d = xi.shape
     if n >= BLAS_POINTS:
         LX = np.dot(xi, np.ascontiguousarray(L.T))
@@ -387,10 +390,12 @@ def points_into(m, L, xi, X, lower):
         return
     for i in range(n):
         for a in range(d):
-            s = m[a]
-            for b in range(a + 1 if lower else d):
-                s += L[a, b] * xi[i, b]
-            X[i, a] = s
+            X[i, a] = m[a]
+        for b in range(d):
+            x = xi[i, b]
+            if x != 0.0:
+                for a in range(b if lower else 0, d):
+                    X[i, a] += L[a, b] * x
 
 
 @_jit
@@ -409,20 +414,26 @@ def times_transpose_into(Z, E, Y):
 
 
 @_jit
-def weighted_moments(X, Y, m, w_m, w_c):
-    """Moments of y from points X [n, d] (around m) and their images Y [n, dy], streamed point by point:
-    mu = sum w_m y_i, S = sum w_c (y_i - mu)(y_i - mu)^T, C = sum w_c (x_i - m)(y_i - mu)^T.
+def weighted_moments(R, xi, Y, w_m, w_c):
+    """Moments of y from the images Y [n, dy] of the points x_i = m + R xi_i (R [d, d] any square root of the
+    covariance, xi [n, d] the unit points), streamed point by point: mu = sum w_m y_i, S = sum w_c (y_i -
+    mu)(y_i - mu)^T, C = sum w_c (x_i - m)(y_i - mu)^T = R G (:func:`weighted_moments_into`).
     Returns (mu, S, C, finite): finite is False when Y has a non-finite entry."""
-    d, dy = X.shape[1], Y.shape[1]
-    mu, S, C = np.empty(dy), np.empty((dy, dy)), np.empty((d, dy))
-    return mu, S, C, weighted_moments_into(X, Y, m, w_m, w_c, mu, S, C, np.empty(dy))
+    d, dy = xi.shape[1], Y.shape[1]
+    mu, S, G = np.empty(dy), np.empty((dy, dy)), np.empty((d, dy))
+    finite = weighted_moments_into(xi, Y, w_m, w_c, mu, S, G, np.empty(dy))
+    C = np.empty((d, dy))
+    root_times_into(R, G, C, False)
+    return mu, S, C, finite
 
 
 @_jit
-def weighted_moments_into(X, Y, m, w_m, w_c, mu, S, C, e):
-    """:func:`weighted_moments` into mu [dy], S [dy, dy], C [d, dy] (e [dy]: work space) over X's n rows (Y
-    may have more: they are not read): finite."""
-    n, d = X.shape
+def weighted_moments_into(xi, Y, w_m, w_c, mu, S, G, e):
+    """mu [dy], S [dy, dy] and G = sum w_c xi_i (y_i - mu)^T [d, dy] from the unit points xi [n, d] and
+    the images Y of their points (its first n rows; e [dy]: work space): finite. G is the cross-covariance
+    in the root's coordinates, Cov(x, y) = R G for the points m + R xi_i whatever the root R; the unit
+    points' zero coordinates are skipped (O(n dy) for cubature, not O(n d dy))."""
+    n, d = xi.shape
     dy = Y.shape[1]
     if n >= BLAS_POINTS:
         Yn = np.ascontiguousarray(Y[:n])
@@ -433,11 +444,11 @@ def weighted_moments_into(X, Y, m, w_m, w_c, mu, S, C, e):
         for a in range(dy):
             for b in range(a):
                 S[a, b] = S[b, a] = 0.5 * (S[a, b] + S[b, a])
-        C[:] = np.dot(np.ascontiguousarray((X - m).T), Wy)
+        G[:] = np.dot(np.ascontiguousarray(xi.T), Wy)
         return math.isfinite(np.sum(Yn))
     mu[:] = 0.0
     S[:] = 0.0
-    C[:] = 0.0
+    G[:] = 0.0
     total = 0.0
     for i in range(n):
         for a in range(dy):
@@ -452,13 +463,27 @@ def weighted_moments_into(X, Y, m, w_m, w_c, mu, S, C, e):
             for b in range(a, dy):
                 S[a, b] += we * e[b]
         for a in range(d):
-            wx = w * (X[i, a] - m[a])
-            for b in range(dy):
-                C[a, b] += wx * e[b]
+            x = xi[i, a]
+            if x != 0.0:
+                wx = w * x
+                for b in range(dy):
+                    G[a, b] += wx * e[b]
     for a in range(dy):
         for b in range(a):
             S[a, b] = S[b, a]
     return math.isfinite(total)
+
+
+@_jit
+def root_times_into(R, G, C, lower):
+    """C = R G (R [d, d]; ``lower``: R is lower triangular): the cross-covariance from root coordinates."""
+    d, dy = G.shape
+    for a in range(d):
+        for p in range(dy):
+            s = 0.0
+            for b in range(a + 1 if lower else d):
+                s += R[a, b] * G[b, p]
+            C[a, p] = s
 
 
 @_jit
@@ -594,25 +619,23 @@ def innovation_log_density(v, L):
 @_jit
 def linear_form(L, m, mu_y, S_y, C_xy):
     """The statistical linearisation H = C_xy^T P^-1, b = mu_y - H m, Omega = S_y - H C_xy from the lower
-    Cholesky factor L of P: (H [dy, dx], b [dy], Omega [dy, dy])."""
+    Cholesky factor L of P: (H [dy, dx], b [dy], Omega [dy, dy]) (:func:`linear_form_into` of G = L^-1 C_xy)."""
     dx, dy = C_xy.shape
     H, b, Omega = np.empty((dy, dx)), np.empty(dy), np.empty((dy, dy))
-    linear_form_into(L, m, mu_y, S_y, C_xy, H, b, Omega)
+    linear_form_into(L, m, mu_y, S_y, solve_lower(L, C_xy), H, b, Omega)
     return H, b, Omega
 
 
 @_jit
-def linear_form_into(L, m, mu_y, S_y, C_xy, H, b, Omega):
-    """:func:`linear_form` into H [dy, dx], b [dy], Omega [dy, dy] (symmetric)."""
-    dx, dy = C_xy.shape
-    for p in range(dy):  # row p of H: P^-1 C_xy[:, p] = L^-T L^-1 C_xy[:, p]
-        for i in range(dx):
-            s = C_xy[i, p]
-            for k in range(i):
-                s -= L[i, k] * H[p, k]
-            H[p, i] = s / L[i, i]
+def linear_form_into(L, m, mu_y, S_y, G, H, b, Omega):
+    """The statistical linearisation from the root coordinates G = L^-1 C_xy [dx, dy] of the
+    cross-covariance (:func:`weighted_moments_into` of points m + L xi_i; L the lower Cholesky factor of
+    P): H = C_xy^T P^-1 = G^T L^-1 [dy, dx], b = mu_y - H m [dy], Omega = S_y - H C_xy = S_y - G^T G
+    [dy, dy] (symmetric by construction), into H, b, Omega."""
+    dx, dy = G.shape
+    for p in range(dy):  # row p of H: L^-T G[:, p], one back substitution
         for i in range(dx - 1, -1, -1):
-            s = H[p, i]
+            s = G[i, p]
             for k in range(i + 1, dx):
                 s -= L[k, i] * H[p, k]
             H[p, i] = s / L[i, i]
@@ -624,7 +647,7 @@ def linear_form_into(L, m, mu_y, S_y, C_xy, H, b, Omega):
         for q in range(p + 1):
             s = 0.5 * (S_y[p, q] + S_y[q, p])
             for i in range(dx):
-                s -= H[p, i] * C_xy[i, q]
+                s -= G[i, p] * G[i, q]
             Omega[p, q] = s
             Omega[q, p] = s
 
@@ -1087,6 +1110,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     X = np.empty((B, n, d))
     first = np.zeros(B, dtype=np.int64)  # each start's first row in a stacked call
     Ys, mu_s, S_s, C_s, e_s = np.empty((n, r)), np.empty(r), np.empty((r, r)), np.empty((d, r)), np.empty(r)
+    G_s, G_d = np.empty((d, r)), np.empty((d, dx))  # the cross-covariances in the belief's root coordinates
     L_s, w_s, W_s = np.zeros((r, r)), np.empty(r), np.empty((r, d))
     mu_d, S_d, C_d, e_d = np.empty(dx), np.empty((dx, dx)), np.empty((d, dx)), np.empty(dx)
     zero_r, zero_rr, zero_xx = np.zeros(r), np.zeros((r, r)), np.zeros((dx, dx))
@@ -1138,10 +1162,11 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                     affine_moments_into(E[t], zero_r, zero_rr, mu[b], C[b], mu_s, S_s, C_s)
                 else:
                     times_transpose_into(Z[first[b]:], E[t], Ys)
-                    if not weighted_moments_into(X[b], Ys, mu[b], w_m, w_c, mu_s, S_s, C_s, e_s):
+                    if not weighted_moments_into(xi, Ys, w_m, w_c, mu_s, S_s, G_s, e_s):
                         status[b], step[b] = 2, t
                         continue
-                    linear_form_into(Lc[b], mu[b], mu_s, S_s, C_s, st_H[b, t], st_b[b, t], st_O[b, t])
+                    root_times_into(Lc[b], G_s, C_s, True)
+                    linear_form_into(Lc[b], mu[b], mu_s, S_s, G_s, st_H[b, t], st_b[b, t], st_O[b, t])
                 info, ll = condition_on_measurement_into(mu[b], C[b], mu_s, S_s, C_s, y_star[t], noise_y[b], L_s,
                                                          w_s, W_s)
                 if info != 0:
@@ -1195,10 +1220,11 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                     x_r[b, t + 1, j] = Y[o + n, j]
                     if not math.isfinite(Y[o + n, j]):
                         riding[b] = False
-            if not weighted_moments_into(X[b], Y[o:], mu[b], w_m, w_c, mu_d, S_d, C_d, e_d):  # its n points' rows
+            if not weighted_moments_into(xi, Y[o:], w_m, w_c, mu_d, S_d, G_d, e_d):  # its n points' rows
                 status[b], step[b] = 1, t
                 continue
-            linear_form_into(Lc[b], mu[b], mu_d, S_d, C_d, dyn_H[b, t], dyn_b[b, t], dyn_O[b, t])
+            root_times_into(Lc[b], G_d, C_d, True)
+            linear_form_into(Lc[b], mu[b], mu_d, S_d, G_d, dyn_H[b, t], dyn_b[b, t], dyn_O[b, t])
             if predict_into(mu_d, S_d, C_d, Q[t], m[b], P[b], cross[b, t], Lp[b]) != 0:
                 status[b], step[b] = (4 if np.isfinite(P[b]).all() else 7), t + 1
                 continue
@@ -1219,11 +1245,13 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                     status[b], step[b] = 8, T
                     continue
                 Y = mmt(Z, E_T)
-                mu_y, S_y, C_vy, finite = weighted_moments(XT, Y, m[b], w_m_x, w_c_x)
-                if not finite:
+                mu_y, S_y, G_T = np.empty(rT), np.empty((rT, rT)), np.empty((dx, rT))
+                if not weighted_moments_into(xi_x, Y, w_m_x, w_c_x, mu_y, S_y, G_T, np.empty(rT)):
                     status[b], step[b] = 2, T
                     continue
-                linear_form_into(Lp[b], m[b], mu_y, S_y, C_vy, tm_H[b, 0], tm_b[b, 0], tm_O[b, 0])
+                C_vy = np.empty((dx, rT))
+                root_times_into(Lp[b], G_T, C_vy, True)
+                linear_form_into(Lp[b], m[b], mu_y, S_y, G_T, tm_H[b, 0], tm_b[b, 0], tm_O[b, 0])
             info, ll = condition_on_measurement_into(m[b], P[b], mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha[b],
                                                      np.zeros((rT, rT)), np.empty(rT), np.empty((rT, dx)))
             if info != 0:

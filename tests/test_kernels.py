@@ -433,14 +433,46 @@ def test_point_kernels_on_either_side_of_the_blas_size_equal_numpy(n):
     Y = np.empty((n, dy))
     kernels.times_transpose_into(Z, E, Y)
     np.testing.assert_allclose(Y, Z @ E.T, rtol=0, atol=ROUND_OFF)
-    mu, S, C, finite = kernels.weighted_moments(X, Y, m, w, w)
+    mu, S, C, finite = kernels.weighted_moments(L, xi, Y, w, w)
     e = Y - w @ Y
     np.testing.assert_allclose(mu, w @ Y, rtol=0, atol=ROUND_OFF)
     np.testing.assert_allclose(S, (w[:, None] * e).T @ e, rtol=0, atol=ROUND_OFF)
     np.testing.assert_allclose(C, (w[:, None] * (X - m)).T @ e, rtol=0, atol=ROUND_OFF)
     assert finite and np.array_equal(S, S.T)
     Y[n // 2, 1] = np.nan
-    assert not kernels.weighted_moments(X, Y, m, w, w)[3]
+    assert not kernels.weighted_moments(L, xi, Y, w, w)[3]
+
+
+@pytest.mark.parametrize("backend", [i2c.Cubature(), i2c.Unscented(), i2c.GaussHermite(degree=3)])
+def test_sparse_unit_points_give_the_dense_formulas(backend):
+    """The point kernels skip the unit points' zero coordinates (a cubature point has one non-zero): the
+    points, the moments and the statistical linearisation from root coordinates (H = G^T L^-1, Omega = S -
+    G^T G) equal the dense formulas (H = C^T P^-1, Omega = S - H C) for sparse and dense rules alike."""
+    rng = np.random.default_rng(3)
+    d, dy = 5, 4
+    A = rng.standard_normal((d, d))
+    P = A @ A.T + 0.1 * np.eye(d)
+    L = np.linalg.cholesky(P)
+    m = rng.standard_normal(d)
+    xi, w_m, w_c = kernels.contiguous(*backend.rule(d))
+    X = np.empty(xi.shape)
+    kernels.points_into(m, L, xi, X, True)
+    np.testing.assert_allclose(X, m + xi @ L.T, rtol=0, atol=ROUND_OFF)
+    Y = np.ascontiguousarray(np.sin(X[:, :dy]) + X[:, 1:dy + 1] ** 2)
+    mu_ref = w_m @ Y
+    e = Y - mu_ref
+    C_ref = (w_c[:, None] * (X - m)).T @ e
+    S_ref = (w_c[:, None] * e).T @ e
+    mu, S, G = np.empty(dy), np.empty((dy, dy)), np.empty((d, dy))
+    assert kernels.weighted_moments_into(xi, Y, w_m, w_c, mu, S, G, np.empty(dy))
+    np.testing.assert_allclose(L @ G, C_ref, rtol=0, atol=ROUND_OFF)
+    H, b, Omega = np.empty((dy, d)), np.empty(dy), np.empty((dy, dy))
+    kernels.linear_form_into(L, m, mu, S, G, H, b, Omega)
+    H_ref = np.linalg.solve(P, C_ref).T
+    np.testing.assert_allclose(H, H_ref, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(b, mu_ref - H_ref @ m, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(Omega, S_ref - H_ref @ C_ref, rtol=0, atol=1e-11)
+    assert np.array_equal(Omega, Omega.T)
 
 
 @pytest.mark.parametrize("python", [False, True])

@@ -57,9 +57,9 @@ def weighted_moments(g: Callable[[np.ndarray], np.ndarray], m: np.ndarray, P: np
     """Moments of y = g(x), x ~ N(m, P), from unit points xi [n, d] and weights (module docstring)."""
     m = np.ascontiguousarray(m, dtype=np.float64)
     xi, w_m, w_c = (np.array(a, dtype=np.float64) for a in (xi, w_m, w_c))  # writeable: one kernel type
-    X = kernels.points_from_root(m, np.ascontiguousarray(sqrt_cov(P)), xi)
-    Y = np.ascontiguousarray(evaluate(g, X))
-    mu, S, C, _ = kernels.weighted_moments(X, Y, m, w_m, w_c)  # streamed: no [n, d, d] temporaries
+    R = np.ascontiguousarray(sqrt_cov(P))
+    Y = np.ascontiguousarray(evaluate(g, kernels.points_from_root(m, R, xi)))
+    mu, S, C, _ = kernels.weighted_moments(R, xi, Y, w_m, w_c)  # streamed: no [n, d, d] temporaries
     return mu, S, C
 
 
