@@ -63,15 +63,16 @@ def symmetric_psd(name: str, matrix: np.ndarray, definite: bool) -> np.ndarray:
     """
     if matrix.ndim < 2 or matrix.shape[-1] != matrix.shape[-2]:
         raise ValueError(f"{name} must be a square matrix, got shape {list(matrix.shape)}")
-    scale = max(1.0, float(np.max(np.abs(matrix), initial=0.0)))
-    asym = float(np.max(np.abs(matrix - np.swapaxes(matrix, -1, -2)), initial=0.0))
+    n = matrix.shape[-1]
+    if n == 0:
+        return matrix
+    # one compiled pass: symmetry, and a Cholesky factorisation of each (the eigenvalues only to report)
+    scale, asym, factored = kernels.symmetric_definite(
+        np.ascontiguousarray(matrix.reshape(-1, n, n), dtype=np.float64), SYMMETRY_TOL)
     if asym > SYMMETRY_TOL * scale:
         raise ValueError(f"{name} must be symmetric, got max |M - M^T| = {asym:.3g}")
-    if matrix.shape[-1] == 0:
+    if factored:
         return matrix
-    n = matrix.shape[-1]
-    if kernels.definite_stack(np.ascontiguousarray(matrix.reshape(-1, n, n), dtype=np.float64)) == 0:
-        return matrix  # every Cholesky factorisation succeeded: positive definite (the eigenvalues only to report)
     eig_min = float(np.min(np.linalg.eigvalsh(matrix)))
     if definite and eig_min <= 0.0:
         kind = "positive definite"

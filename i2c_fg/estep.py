@@ -48,7 +48,6 @@ from typing import NamedTuple
 
 import numpy as np
 from gtsam.symbol_shorthand import U, X
-from scipy.linalg import lapack
 
 from . import kernels
 from .gaussian import (
@@ -450,7 +449,8 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
             python[where] = (family.model, width)
         else:
             return None
-    if _control_arrays(graph.factors[index["control"]]) is None:
+    control = graph.factors[index["control"]]
+    if control.affine is None and not isinstance(control.policy, ExpertPolicy):  # no _control_arrays
         return None
     if any(f is not None for f in (*funcs.values(), *python.values())):
         rule_tau = None if backend is None else backend.rule(graph.dim_x + graph.dim_u)
@@ -670,10 +670,10 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
     dfam, dlin = dynamics
     Q = dlin.Omega + dfam.noise_cov
     prior = graph.initial.prior
-    L0, info = lapack.dpotrf(prior.cov, lower=1, clean=1)
+    W0, info = kernels.whitening_stack(kernels.contiguous(prior.cov)[0][None])
     if info != 0:
         raise _not_pd("initial state factor covariance", prior.cov, 0)
-    W0 = np.linalg.solve(L0, np.eye(dx))
+    W0 = W0[0]
     mean, cov, s, S, K, k, Spi, info = kernels.information_backward(*kernels.contiguous(
         dlin.H, dlin.b, Q, control.H, control.b, control.Omega, A, r, A_T, r_T, W0, W0 @ prior.mean))
     if info > 0:

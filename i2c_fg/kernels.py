@@ -253,15 +253,24 @@ def qr_into(A, nrow, lead, top):
 
 
 @_jit
-def definite_stack(S):
-    """1 + the first matrix of a stack of symmetric matrices S [N, n, n] (their lower triangles read) whose
-    Cholesky factorisation fails, or 0 when every one is positive definite."""
+def symmetric_definite(S, tol):
+    """One pass over a stack of square matrices S [N, n, n]: (scale, asymmetry, definite) with scale =
+    max(1, max |S|), asymmetry = max |S - S^T| and definite: the asymmetry is at most tol x scale and every
+    Cholesky factorisation (of the lower triangles) succeeds."""
     N, n = S.shape[0], S.shape[1]
+    scale, asym = 1.0, 0.0
+    for t in range(N):
+        for i in range(n):
+            for j in range(n):
+                scale = max(scale, abs(S[t, i, j]))
+                asym = max(asym, abs(S[t, i, j] - S[t, j, i]))
+    if asym > tol * scale:
+        return scale, asym, False
     L = np.zeros((n, n))
     for t in range(N):
         if cholesky_into(S[t], L, 0) != 0:
-            return t + 1
-    return 0
+            return scale, asym, False
+    return scale, asym, True
 
 
 @_jit
@@ -362,11 +371,34 @@ def condition_on_prior_into(m, P, K, k, Sigma, mu, C):
 def expert_gaussian(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten):
     """The expert mixture's Gaussian at x's forward mean m (:meth:`i2c_fg.policy.ExpertPolicy.gaussian_at`):
     p = exp(-|whiten (m - state_mean)|^2 / 2), (p K, p k + (1-p) mu_u, p S_cl + (1-p) S_ol + p (1-p) delta delta^T)."""
-    w = mv(whiten, m - state_mean)
-    p = math.exp(-0.5 * dot(w, w))
-    delta = mv(K, m) + k - mu_u
-    cov = p * S_cl + (1.0 - p) * S_ol + p * (1.0 - p) * np.outer(delta, delta)
-    return p * K, p * k + (1.0 - p) * mu_u, cov
+    du, dx = K.shape
+    Ko, ko, So = np.empty((du, dx)), np.empty(du), np.empty((du, du))
+    expert_gaussian_into(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten, Ko, ko, So, np.empty(du))
+    return Ko, ko, So
+
+
+@_jit
+def expert_gaussian_into(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten, Ko, ko, So, delta):
+    """:func:`expert_gaussian` into Ko [du, dx], ko [du], So [du, du] (delta [du]: work space), allocating
+    nothing (it runs at every step of the forward sweep)."""
+    du, dx = K.shape
+    q = 0.0
+    for i in range(dx):  # |whiten (m - state_mean)|^2
+        s = 0.0
+        for j in range(dx):
+            s += whiten[i, j] * (m[j] - state_mean[j])
+        q += s * s
+    p = math.exp(-0.5 * q)
+    for i in range(du):
+        s = k[i] - mu_u[i]
+        for j in range(dx):
+            s += K[i, j] * m[j]
+            Ko[i, j] = p * K[i, j]
+        delta[i] = s
+        ko[i] = p * k[i] + (1.0 - p) * mu_u[i]
+    for i in range(du):
+        for j in range(du):
+            So[i, j] = p * S_cl[i, j] + (1.0 - p) * S_ol[i, j] + p * (1.0 - p) * delta[i] * delta[j]
 
 
 @_jit
@@ -1115,6 +1147,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     mu_d, S_d, C_d, e_d = np.empty(dx), np.empty((dx, dx)), np.empty((d, dx)), np.empty(dx)
     zero_r, zero_rr, zero_xx = np.zeros(r), np.zeros((r, r)), np.zeros((dx, dx))
     noise_y = np.empty((B, r, r))
+    K_e, k_e, S_e, delta_e = np.empty((du, dx)), np.empty(du), np.empty((du, du)), np.empty(du)  # expert's Gaussian
     have_Lp = np.zeros(B, dtype=np.bool_)
     for b in range(B):
         noise_y[b] = np.eye(r) / alpha[b]
@@ -1128,8 +1161,9 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             pred_mean[b, t] = m[b]
             pred_cov[b, t] = P[b]
             if expert[b]:
-                K, k, S = expert_gaussian(m[b], Kc[b, t], kc[b, t], Sc[b, t], mu_ol[b, t], S_ol[b, t],
-                                          state_mean[b, t], whiten[b, t])
+                K, k, S = K_e, k_e, S_e
+                expert_gaussian_into(m[b], Kc[b, t], kc[b, t], Sc[b, t], mu_ol[b, t], S_ol[b, t], state_mean[b, t],
+                                     whiten[b, t], K, k, S, delta_e)
             else:
                 K, k, S = Kc[b, t], kc[b, t], Sc[b, t]
             lin_K[b, t] = K
