@@ -46,6 +46,7 @@ STATE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1])
 RANK_TOL = 1e-10
 
 _jit = nb.njit(cache=True, nogil=True)
+_inline = nb.njit(cache=True, nogil=True, inline="always")
 
 #: At or above this many points, a step's products over the points go to BLAS (numba's np.dot) instead of
 #: loops: a loop over a point's few entries runs at a fraction of BLAS's flop rate (measured at 16,384
@@ -87,7 +88,7 @@ def mm(A, B):
 def mmt(A, B):
     """A [n, k] B^T for B [m, k] (:func:`times_transpose_into`)."""
     X = np.empty((A.shape[0], B.shape[0]))
-    times_transpose_into(A, B, X)
+    times_transpose_into(A, 0, B, X)
     return X
 
 
@@ -145,7 +146,7 @@ def cholesky(A):
     return L, cholesky_into(A, L, 0)
 
 
-@_jit
+@_inline
 def cholesky_into(A, L, known):
     """L L^T = A into L (lower; its strict upper triangle zeroed), reading A's lower triangle (A may be L):
     info (0, or the failing leading minor). ``known``: L's leading [known, known] block already holds the
@@ -339,7 +340,7 @@ def condition_on_prior(m, P, K, k, Sigma):
     return mu, C
 
 
-@_jit
+@_inline
 def condition_on_prior_into(m, P, K, k, Sigma, mu, C):
     """:func:`condition_on_prior` into mu [d], C [d, d]."""
     dx, du = m.shape[0], k.shape[0]
@@ -377,7 +378,7 @@ def expert_gaussian(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten):
     return Ko, ko, So
 
 
-@_jit
+@_inline
 def expert_gaussian_into(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten, Ko, ko, So, delta):
     """:func:`expert_gaussian` into Ko [du, dx], ko [du], So [du, du] (delta [du]: work space), allocating
     nothing (it runs at every step of the forward sweep)."""
@@ -409,7 +410,7 @@ def points_from_root(m, L, xi):
     return X
 
 
-@_jit
+@_inline
 def points_into(m, L, xi, X, lower):
     """m + L xi_i into X [n, d]; ``lower``: L is lower triangular (column b has rows >= b only). The unit
     points' zero coordinates are skipped: a cubature or unscented point has one, so it costs O(d)."""
@@ -430,18 +431,19 @@ def points_into(m, L, xi, X, lower):
                     X[i, a] += L[a, b] * x
 
 
-@_jit
-def times_transpose_into(Z, E, Y):
-    """Y = Z E^T for the rows of Z [n, k] and E [r, k] into Y [n, r] (the cost rows of the features)."""
+@_inline
+def times_transpose_into(Z, first, E, Y):
+    """Y = Z_n E^T for the n = Y.shape[0] rows of Z [N, k] from row ``first`` on and E [r, k] into Y [n, r]
+    (the cost rows of the features)."""
     n, r = Y.shape
     if n >= BLAS_POINTS:
-        Y[:] = np.dot(np.ascontiguousarray(Z[:n]), np.ascontiguousarray(E.T))
+        Y[:] = np.dot(np.ascontiguousarray(Z[first:first + n]), np.ascontiguousarray(E.T))
         return
     for i in range(n):
         for p in range(r):
             acc = 0.0
             for q in range(Z.shape[1]):
-                acc += Z[i, q] * E[p, q]
+                acc += Z[first + i, q] * E[p, q]
             Y[i, p] = acc
 
 
@@ -453,22 +455,22 @@ def weighted_moments(R, xi, Y, w_m, w_c):
     Returns (mu, S, C, finite): finite is False when Y has a non-finite entry."""
     d, dy = xi.shape[1], Y.shape[1]
     mu, S, G = np.empty(dy), np.empty((dy, dy)), np.empty((d, dy))
-    finite = weighted_moments_into(xi, Y, w_m, w_c, mu, S, G, np.empty(dy))
+    finite = weighted_moments_into(xi, Y, 0, w_m, w_c, mu, S, G, np.empty(dy))
     C = np.empty((d, dy))
     root_times_into(R, G, C, False)
     return mu, S, C, finite
 
 
-@_jit
-def weighted_moments_into(xi, Y, w_m, w_c, mu, S, G, e):
+@_inline
+def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
     """mu [dy], S [dy, dy] and G = sum w_c xi_i (y_i - mu)^T [d, dy] from the unit points xi [n, d] and
-    the images Y of their points (its first n rows; e [dy]: work space): finite. G is the cross-covariance
+    the images Y of their points (its n rows from row ``first`` on; e [dy]: work space): finite. G is the cross-covariance
     in the root's coordinates, Cov(x, y) = R G for the points m + R xi_i whatever the root R; the unit
     points' zero coordinates are skipped (O(n dy) for cubature, not O(n d dy))."""
     n, d = xi.shape
     dy = Y.shape[1]
     if n >= BLAS_POINTS:
-        Yn = np.ascontiguousarray(Y[:n])
+        Yn = np.ascontiguousarray(Y[first:first + n])
         mu[:] = np.dot(w_m, Yn)
         Yc = Yn - mu
         Wy = Yc * w_c.reshape(n, 1)
@@ -484,12 +486,12 @@ def weighted_moments_into(xi, Y, w_m, w_c, mu, S, G, e):
     total = 0.0
     for i in range(n):
         for a in range(dy):
-            mu[a] += w_m[i] * Y[i, a]
-            total += Y[i, a]
+            mu[a] += w_m[i] * Y[first + i, a]
+            total += Y[first + i, a]
     for i in range(n):
         w = w_c[i]
         for a in range(dy):
-            e[a] = Y[i, a] - mu[a]
+            e[a] = Y[first + i, a] - mu[a]
         for a in range(dy):
             we = w * e[a]
             for b in range(a, dy):
@@ -506,7 +508,7 @@ def weighted_moments_into(xi, Y, w_m, w_c, mu, S, G, e):
     return math.isfinite(total)
 
 
-@_jit
+@_inline
 def root_times_into(R, G, C, lower):
     """C = R G (R [d, d]; ``lower``: R is lower triangular): the cross-covariance from root coordinates."""
     d, dy = G.shape
@@ -527,7 +529,7 @@ def affine_moments(H, b, Omega, mu, C):
     return mu_y, S_y, C_vy
 
 
-@_jit
+@_inline
 def affine_moments_into(H, b, Omega, mu, C, mu_y, S_y, C_vy):
     """:func:`affine_moments` into mu_y [dy], S_y [dy, dy], C_vy [d, dy]."""
     dy, d = H.shape
@@ -560,7 +562,7 @@ def condition_on_measurement(mu, C, mu_y, S_y, C_vy, target, R):
     return mu, C, target - mu_y, L, info
 
 
-@_jit
+@_inline
 def condition_on_measurement_into(mu, C, mu_y, S_y, C_vy, target, R, L, w, W):
     """:func:`condition_on_measurement` in place on (mu, C), in whitened form: L = chol(S_y + R),
     W = L^-1 C_vy^T, w = L^-1 v for the innovation v = target - mu_y; mu += W^T w, C -= W^T W. L [dy, dy]
@@ -623,7 +625,7 @@ def predict(mu_y, S_y, C_vy, Q):
     return m, P, cross, info
 
 
-@_jit
+@_inline
 def predict_into(mu_y, S_y, C_vy, Q, m, P, cross, L):
     """:func:`predict` into m [dx], P [dx, dx], cross [dx, d] and P's Cholesky factor L [dx, dx]: info."""
     d, dx = C_vy.shape
@@ -658,7 +660,7 @@ def linear_form(L, m, mu_y, S_y, C_xy):
     return H, b, Omega
 
 
-@_jit
+@_inline
 def linear_form_into(L, m, mu_y, S_y, G, H, b, Omega):
     """The statistical linearisation from the root coordinates G = L^-1 C_xy [dx, dy] of the
     cross-covariance (:func:`weighted_moments_into` of points m + L xi_i; L the lower Cholesky factor of
@@ -1139,7 +1141,6 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     # work space: the loop allocates nothing but the stacked points and the model functions' outputs
     m, P, Lp = m0.copy(), P0.copy(), np.zeros((B, dx, dx))  # the predicted states and their Cholesky factors
     mu, C, Lc = np.empty((B, d)), np.empty((B, d, d)), np.zeros((B, d, d))  # the beliefs over tau and factors
-    X = np.empty((B, n, d))
     first = np.zeros(B, dtype=np.int64)  # each start's first row in a stacked call
     Ys, mu_s, S_s, C_s, e_s = np.empty((n, r)), np.empty(r), np.empty((r, r)), np.empty((d, r)), np.empty(r)
     G_s, G_d = np.empty((d, r)), np.empty((d, dx))  # the cross-covariances in the belief's root coordinates
@@ -1148,101 +1149,106 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     zero_r, zero_rr, zero_xx = np.zeros(r), np.zeros((r, r)), np.zeros((dx, dx))
     noise_y = np.empty((B, r, r))
     K_e, k_e, S_e, delta_e = np.empty((du, dx)), np.empty(du), np.empty((du, du)), np.empty(du)  # expert's Gaussian
+    # the stacked points of every start (the stage cost's; the dynamics', with a rollout's row each): the
+    # model functions are called on their leading rows (work space: a function keeps no reference to them)
+    Xs_all, Us_all = np.empty((B * n, dx)), np.empty((B * n, du))
+    Xd_all, Ud_all = np.empty((B * (n + 1), dx)), np.empty((B * (n + 1), du))
+    Xw = np.empty((n, d))  # one start's points
     have_Lp = np.zeros(B, dtype=np.bool_)
     for b in range(B):
         noise_y[b] = np.eye(r) / alpha[b]
         have_Lp[b] = cholesky_into(P[b], Lp[b], 0) == 0
     stage_points = r > 0 and condition and not stage_affine
+    # Views of the per-start arrays are taken once per start and phase of a step, and results are stored
+    # element by element: each view costs a reference count up and down (atomic: ~10 ns, measured), which
+    # at ~70 views per step was a third of the sweep's time on the pendulum.
     for t in range(T):
         rows = 0
         for b in range(B):  # the control prior; the stage cost's points
             if status[b] != 0:
                 continue
-            pred_mean[b, t] = m[b]
-            pred_cov[b, t] = P[b]
+            mb, Pb, mub, Cb, Lcb = m[b], P[b], mu[b], C[b], Lc[b]
+            _put_vector(pred_mean, b, t, mb)
+            _put_matrix(pred_cov, b, t, Pb)
             if expert[b]:
                 K, k, S = K_e, k_e, S_e
-                expert_gaussian_into(m[b], Kc[b, t], kc[b, t], Sc[b, t], mu_ol[b, t], S_ol[b, t], state_mean[b, t],
+                expert_gaussian_into(mb, Kc[b, t], kc[b, t], Sc[b, t], mu_ol[b, t], S_ol[b, t], state_mean[b, t],
                                      whiten[b, t], K, k, S, delta_e)
             else:
                 K, k, S = Kc[b, t], kc[b, t], Sc[b, t]
-            lin_K[b, t] = K
-            lin_k[b, t] = k
-            lin_S[b, t] = S
-            condition_on_prior_into(m[b], P[b], K, k, S, mu[b], C[b])
-            prior_mean[b, t] = mu[b]
-            prior_cov[b, t] = C[b]
+            _put_matrix(lin_K, b, t, K)
+            _put_vector(lin_k, b, t, k)
+            _put_matrix(lin_S, b, t, S)
+            condition_on_prior_into(mb, Pb, K, k, S, mub, Cb)
+            _put_vector(prior_mean, b, t, mub)
+            _put_matrix(prior_cov, b, t, Cb)
             if stage_points:
-                if _factor(C[b], Lc[b], Lp[b], have_Lp[b], dx) != 0:
+                if _factor(Cb, Lcb, Lp[b], have_Lp[b], dx) != 0:
                     status[b], step[b] = 5, t
                     continue
-                points_into(mu[b], Lc[b], xi, X[b], True)
+                points_into(mub, Lcb, xi, Xw, True)
+                _split_into(Xw, Xs_all, Us_all, rows, dx)
                 first[b] = rows
                 rows += n
         if stage_points and rows > 0:
-            Xx, U = np.empty((rows, dx)), np.empty((rows, du))
-            for b in range(B):
-                if status[b] == 0:
-                    _split(X[b], Xx[first[b]:], U[first[b]:], dx)
-            Z = _stage(h, py_h, 1, t, Xx, U)
+            Z = _stage(h, py_h, 1, t, Xs_all[:rows], Us_all[:rows])
             if not _shape_ok(Z, rows, E.shape[2]):
                 _fail_all(status, step, 8, t)
         rows = 0
         for b in range(B):  # the stage cost's update; the dynamics' points
             if status[b] != 0:
                 continue
+            mub, Cb, Lcb = mu[b], C[b], Lc[b]
             if r > 0 and condition:
                 if stage_affine:
-                    affine_moments_into(E[t], zero_r, zero_rr, mu[b], C[b], mu_s, S_s, C_s)
+                    affine_moments_into(E[t], zero_r, zero_rr, mub, Cb, mu_s, S_s, C_s)
                 else:
-                    times_transpose_into(Z[first[b]:], E[t], Ys)
-                    if not weighted_moments_into(xi, Ys, w_m, w_c, mu_s, S_s, G_s, e_s):
+                    times_transpose_into(Z, first[b], E[t], Ys)
+                    if not weighted_moments_into(xi, Ys, 0, w_m, w_c, mu_s, S_s, G_s, e_s):
                         status[b], step[b] = 2, t
                         continue
-                    root_times_into(Lc[b], G_s, C_s, True)
-                    linear_form_into(Lc[b], mu[b], mu_s, S_s, G_s, st_H[b, t], st_b[b, t], st_O[b, t])
-                info, ll = condition_on_measurement_into(mu[b], C[b], mu_s, S_s, C_s, y_star[t], noise_y[b], L_s,
-                                                         w_s, W_s)
+                    root_times_into(Lcb, G_s, C_s, True)
+                    linear_form_into(Lcb, mub, mu_s, S_s, G_s, st_H[b, t], st_b[b, t], st_O[b, t])
+                info, ll = condition_on_measurement_into(mub, Cb, mu_s, S_s, C_s, y_star[t], noise_y[b], L_s, w_s, W_s)
                 if info != 0:
                     status[b], step[b] = (3 if np.isfinite(S_s).all() else 6), t
                     continue
                 log_lik[b] += ll
-            filt_mean[b, t] = mu[b]
-            filt_cov[b, t] = C[b]
+            _put_vector(filt_mean, b, t, mub)
+            _put_matrix(filt_cov, b, t, Cb)
             if dyn_affine:
-                affine_moments_into(F[t], c[t], zero_xx, mu[b], C[b], mu_d, S_d, C_d)
+                affine_moments_into(F[t], c[t], zero_xx, mub, Cb, mu_d, S_d, C_d)
                 if predict_into(mu_d, S_d, C_d, Q[t], m[b], P[b], cross[b, t], Lp[b]) != 0:
                     status[b], step[b] = (4 if np.isfinite(P[b]).all() else 7), t + 1
                     continue
                 have_Lp[b] = True
             else:
-                if _factor(C[b], Lc[b], Lp[b], have_Lp[b] and not (r > 0 and condition), dx) != 0:
+                if _factor(Cb, Lcb, Lp[b], have_Lp[b] and not (r > 0 and condition), dx) != 0:
                     status[b], step[b] = 5, t
                     continue
-                points_into(mu[b], Lc[b], xi, X[b], True)
+                points_into(mub, Lcb, xi, Xw, True)
+                _split_into(Xw, Xd_all, Ud_all, rows, dx)
                 first[b] = rows
                 rows += n + 1 if riding[b] else n
         if dyn_affine or rows == 0:
             continue
-        Xx, U = np.empty((rows, dx)), np.empty((rows, du))
+        Xd, Ud = Xd_all[:rows], Ud_all[:rows]
         for b in range(B):
-            if status[b] != 0:
+            if status[b] != 0 or not riding[b]:
                 continue
-            o = first[b]
-            _split(X[b], Xx[o:], U[o:], dx)
-            if riding[b]:  # the rollout's row: its state and commanded action
-                for i in range(du):
-                    acc = k_r[b, t, i]
-                    for j in range(dx):
-                        acc += K_r[b, t, i, j] * x_r[b, t, j]
-                    u_r[b, t, i] = acc
-                    U[o + n, i] = acc
+            o = first[b] + n  # the rollout's row: its state and commanded action
+            for i in range(du):
+                acc = k_r[b, t, i]
                 for j in range(dx):
-                    Xx[o + n, j] = x_r[b, t, j]
+                    acc += K_r[b, t, i, j] * x_r[b, t, j]
+                u_r[b, t, i] = acc
+                Ud[o, i] = acc
+            for j in range(dx):
+                Xd[o, j] = x_r[b, t, j]
         for i in range(rows):
             for j in range(du):
-                U[i, j] = min(max(U[i, j], low[j]), high[j])
-        Y = _stage(f, py_f, 0, t, Xx, U)
+                Ud[i, j] = min(max(Ud[i, j], low[j]), high[j])
+        Y = _stage(f, py_f, 0, t, Xd, Ud)
         if not _shape_ok(Y, rows, dx):
             _fail_all(status, step, 9, t)
         for b in range(B):  # the dynamics' moments and the prediction
@@ -1254,13 +1260,14 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                     x_r[b, t + 1, j] = Y[o + n, j]
                     if not math.isfinite(Y[o + n, j]):
                         riding[b] = False
-            if not weighted_moments_into(xi, Y[o:], w_m, w_c, mu_d, S_d, G_d, e_d):  # its n points' rows
+            if not weighted_moments_into(xi, Y, o, w_m, w_c, mu_d, S_d, G_d, e_d):  # its n points' rows
                 status[b], step[b] = 1, t
                 continue
-            root_times_into(Lc[b], G_d, C_d, True)
-            linear_form_into(Lc[b], mu[b], mu_d, S_d, G_d, dyn_H[b, t], dyn_b[b, t], dyn_O[b, t])
-            if predict_into(mu_d, S_d, C_d, Q[t], m[b], P[b], cross[b, t], Lp[b]) != 0:
-                status[b], step[b] = (4 if np.isfinite(P[b]).all() else 7), t + 1
+            Lcb, Pb = Lc[b], P[b]
+            root_times_into(Lcb, G_d, C_d, True)
+            linear_form_into(Lcb, mu[b], mu_d, S_d, G_d, dyn_H[b, t], dyn_b[b, t], dyn_O[b, t])
+            if predict_into(mu_d, S_d, C_d, Q[t], m[b], Pb, cross[b, t], Lp[b]) != 0:
+                status[b], step[b] = (4 if np.isfinite(Pb).all() else 7), t + 1
                 continue
             have_Lp[b] = True
     for b in range(B):
@@ -1280,7 +1287,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                     continue
                 Y = mmt(Z, E_T)
                 mu_y, S_y, G_T = np.empty(rT), np.empty((rT, rT)), np.empty((dx, rT))
-                if not weighted_moments_into(xi_x, Y, w_m_x, w_c_x, mu_y, S_y, G_T, np.empty(rT)):
+                if not weighted_moments_into(xi_x, Y, 0, w_m_x, w_c_x, mu_y, S_y, G_T, np.empty(rT)):
                     status[b], step[b] = 2, T
                     continue
                 C_vy = np.empty((dx, rT))
@@ -1297,7 +1304,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
             (x_r, u_r), log_lik, status, step)
 
 
-@_jit
+@_inline
 def _fail_all(status, step, code, t):
     """Every start still running fails with ``code`` at step t (a model function's output was wrong)."""
     for b in range(status.shape[0]):
@@ -1305,7 +1312,7 @@ def _fail_all(status, step, code, t):
             status[b], step[b] = code, t
 
 
-@_jit
+@_inline
 def _factor(C, L, Lp, reuse, dx):
     """chol(C) into L: with ``reuse``, C's leading [dx, dx] block is the predicted covariance whose factor Lp
     holds (its columns are copied, the rest computed): info."""
@@ -1317,15 +1324,30 @@ def _factor(C, L, Lp, reuse, dx):
     return cholesky_into(C, L, 0)
 
 
-@_jit
-def _split(X, Xx, U, dx):
-    """The first X.shape[0] rows of Xx and U: X's x and u parts."""
+@_inline
+def _split_into(X, Xx, U, first, dx):
+    """Rows first.. first + n of Xx and U: the x and u parts of X [n, d]."""
     n, d = X.shape
     for i in range(n):
         for j in range(dx):
-            Xx[i, j] = X[i, j]
+            Xx[first + i, j] = X[i, j]
         for j in range(d - dx):
-            U[i, j] = X[i, dx + j]
+            U[first + i, j] = X[i, dx + j]
+
+
+@_inline
+def _put_vector(dst, b, t, src):
+    """dst[b, t] = src, element by element (no view of dst)."""
+    for i in range(src.shape[0]):
+        dst[b, t, i] = src[i]
+
+
+@_inline
+def _put_matrix(dst, b, t, src):
+    """dst[b, t] = src, element by element (no view of dst)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[b, t, i, j] = src[i, j]
 
 
 @_jit
@@ -1444,17 +1466,18 @@ def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, py
     r = E.shape[1]
     Y, mu_y = np.empty((n, r)), np.empty(r)
     for s in range(S):
-        if cholesky_into(cov[s], L, 0) != 0:
+        cs, ms = cov[s], mean[s]
+        if cholesky_into(cs, L, 0) != 0:
             return out, s + 1
-        points_into(mean[s], L, xi, X, True)
+        points_into(ms, L, xi, X, True)
         if on_state:
             Z = _state(h_T, python, s, X)
         else:
-            _split(X, Xx, U, dx)
+            _split_into(X, Xx, U, 0, dx)
             Z = _stage(h, python, 1, s, Xx, U)
         if not _shape_ok(Z, n, E.shape[2]):
             return out, -(s + 1)
-        times_transpose_into(Z, E[s], Y)
+        times_transpose_into(Z, 0, E[s], Y)
         mu_y[:] = 0.0
         total = 0.0
         for i in range(n):
@@ -1624,7 +1647,7 @@ def _state(fn, python, t, x):
     return fn(x)
 
 
-@_jit
+@_inline
 def _shape_ok(y, n, width):
     """A model function's output is [n, width] (a numba function that raised returns a [0, 0] array)."""
     return y.shape[0] == n and y.shape[1] == width

@@ -431,7 +431,7 @@ def test_point_kernels_on_either_side_of_the_blas_size_equal_numpy(n):
     np.testing.assert_allclose(X, m + xi @ L.T, rtol=0, atol=ROUND_OFF)
     Z, E = rng.standard_normal((n, 6)), rng.standard_normal((dy, 6))
     Y = np.empty((n, dy))
-    kernels.times_transpose_into(Z, E, Y)
+    kernels.times_transpose_into(Z, 0, E, Y)
     np.testing.assert_allclose(Y, Z @ E.T, rtol=0, atol=ROUND_OFF)
     mu, S, C, finite = kernels.weighted_moments(L, xi, Y, w, w)
     e = Y - w @ Y
@@ -464,7 +464,7 @@ def test_sparse_unit_points_give_the_dense_formulas(backend):
     C_ref = (w_c[:, None] * (X - m)).T @ e
     S_ref = (w_c[:, None] * e).T @ e
     mu, S, G = np.empty(dy), np.empty((dy, dy)), np.empty((d, dy))
-    assert kernels.weighted_moments_into(xi, Y, w_m, w_c, mu, S, G, np.empty(dy))
+    assert kernels.weighted_moments_into(xi, Y, 0, w_m, w_c, mu, S, G, np.empty(dy))
     np.testing.assert_allclose(L @ G, C_ref, rtol=0, atol=ROUND_OFF)
     H, b, Omega = np.empty((dy, d)), np.empty(dy), np.empty((dy, dy))
     kernels.linear_form_into(L, m, mu, S, G, H, b, Omega)
