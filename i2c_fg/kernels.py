@@ -464,9 +464,9 @@ def weighted_moments(R, xi, Y, w_m, w_c):
 @_inline
 def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
     """mu [dy], S [dy, dy] and G = sum w_c xi_i (y_i - mu)^T [d, dy] from the unit points xi [n, d] and
-    the images Y of their points (its n rows from row ``first`` on; e [dy]: work space): finite. G is the cross-covariance
-    in the root's coordinates, Cov(x, y) = R G for the points m + R xi_i whatever the root R; the unit
-    points' zero coordinates are skipped (O(n dy) for cubature, not O(n d dy))."""
+    the images Y of their points (its n rows from row ``first`` on; e [dy]: work space): finite. G is the
+    cross-covariance in the root's coordinates, Cov(x, y) = R G for the points m + R xi_i whatever the root
+    R; the unit points' zero coordinates are skipped (O(n dy) for cubature, not O(n d dy))."""
     n, d = xi.shape
     dy = Y.shape[1]
     if n >= BLAS_POINTS:
