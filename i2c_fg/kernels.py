@@ -1444,7 +1444,7 @@ def affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z,
     z = [x; u] (z_T = x), or called back from the :func:`python_functions` block where ``python`` says so;
     ``stage_costs`` False: the stage costs are left out (zero) for the caller to sum."""
     py_f, py_h, py_h_T = (bool(p) for p in python)
-    none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
+    none_stage, none_state = _no_functions()
     f = none_stage if py_f else f
     h = none_stage if py_h else as_stage_function(_stack_features) if h is None else h
     h_T = none_state if py_h_T else as_state_function(_identity_state) if h_T is None else h_T
@@ -1512,7 +1512,7 @@ def _compiled_expected_costs():
 def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m, w_c, python: bool = False):
     """Run the compiled :func:`_expected_costs` for a compiled stage h(x, u) (or terminal h_T(x) when
     ``on_state``), or with ``python`` (h None) the :func:`python_functions` block's Python one."""
-    none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
+    none_stage, none_state = _no_functions()
     h = (none_state if on_state else none_stage) if h is None else h
     return _compiled_expected_costs()(none_stage if on_state else h, h if on_state else none_state, on_state,
                                       dim_x, E, target, mean, cov, xi, w_m, w_c, bool(python))
@@ -1534,9 +1534,14 @@ def _sweep_signature():
 def _compiled_sweep():
     """The compiled sweep, built on first use (one signature for every model: functions are numba
     first-class function values), cached on disk."""
-    as_stage_function(_no_stage_function)
-    as_state_function(_no_state_function)
+    _no_functions()
     return nb.njit(_sweep_signature(), cache=True)(_forward_sweep)
+
+
+@functools.cache
+def _no_functions():
+    """The placeholders passed for an absent (or affine, or Python) stage and state function."""
+    return as_stage_function(_no_stage_function), as_state_function(_no_state_function)
 
 
 def is_compiled(fn) -> bool:
@@ -1585,6 +1590,8 @@ def as_state_function(fn) -> CompiledFunction:
 
 def _as_function(fn, signature, what) -> CompiledFunction:
     if isinstance(fn, CompiledFunction):
+        if fn._signature is signature:  # the common case, without hashing the signature (~10 us a call)
+            return fn
         fn = fn.dispatcher
     if not isinstance(fn, Dispatcher):
         raise ValueError(f"a compiled {what} must be a numba.njit function, got {type(fn).__name__}")
@@ -1688,7 +1695,7 @@ def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
     :func:`python_functions` block; see :func:`_forward_sweep` for the arguments, the per-start ones with a
     leading B axis, and the results); rollout: (x_r0 [B, dx], K_r [B, T, du, dx], k_r [B, T, du]) of the
     controllers whose noise-free rollouts ride along, or None."""
-    none_stage, none_state = as_stage_function(_no_stage_function), as_state_function(_no_state_function)
+    none_stage, none_state = _no_functions()
     py_f, py_h, py_h_T = (bool(p) for p in python)
     roll = rollout is not None
     B, dx, du = m0.shape[0], Q.shape[1], kc.shape[2]
