@@ -162,7 +162,9 @@ class FunctionDynamics:
     """Nonlinear dynamics x_{t+1} = f(x_t, u_t) + eta_t, eta_t ~ N(0, noise_cov).
 
     f: batched, f(x [N, dx], u [N, du]) -> [N, dx]; every inference backend
-    calls it once per time step with all its points.
+    calls it once per time step with all its points. The arrays x and u are the
+    sweep's work space, refilled at the next step: f may return a new array or
+    one of them, but must not keep them (copy what it keeps).
     jacobian: optional, jacobian(x [N, dx], u [N, du]) -> [N, dx, dx + du].
     noise_cov: [dx, dx] PSD (default 0).
     """
@@ -210,6 +212,7 @@ class QuadraticCost:
     h: None for z = [x; u], else batched h(x [N, dx], u [N, du]) -> [N, dz].
     terminal_target [dzT], terminal_weight [dzT, dzT] PSD, both or neither;
     terminal_h: None for z_T = x, else batched h_T(x [N, dx]) -> [N, dzT].
+    Like the dynamics' f, h must not keep its input arrays (the sweep's work space).
     """
 
     target: Array
