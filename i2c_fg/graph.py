@@ -51,6 +51,10 @@ class ControlGraph:
         for kind in ("initial", "control", "dynamics"):
             if kinds.count(kind) != 1:
                 raise ValueError(f"a control graph needs exactly one {kind} family, got {kinds.count(kind)}")
+        for f in self.factors:
+            if len(f.steps) and (min(f.steps) < 0 or max(f.steps) > self.horizon):
+                raise ValueError(f"the {f.kind} family has steps outside 0..{self.horizon}: "
+                                 f"{min(f.steps)}..{max(f.steps)}")
         order = sorted(range(len(self.factors)), key=lambda i: KIND_ORDER.index(kinds[i]))
         object.__setattr__(self, "factors", tuple(self.factors[i] for i in order))
 

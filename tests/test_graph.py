@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import gtsam
@@ -139,3 +140,12 @@ def test_alpha_is_capped_where_the_targets_can_be_met_exactly():
         result = i2c.I2C(task, control_prior=i2c.Gaussian(np.zeros(1), 1e-6 * np.eye(1))).fit(iterations=40)
     assert np.all(result.history.alpha <= i2c.ALPHA_MAX) and result.alpha == i2c.ALPHA_MAX
     assert any("ALPHA_MAX" in str(w.message) for w in caught)
+
+
+def test_a_graph_whose_families_reach_past_its_horizon_is_refused():
+    """The step index is formed lazily; the families' steps are still checked against the horizon when the
+    graph is built."""
+    task = i2c.tasks.make("pendulum", horizon=30)
+    graph = i2c.ControlGraph.from_task(task, task.settings.control_prior, 1.0)
+    with pytest.raises(ValueError, match=r"the control family has steps outside 0..25: 0..29"):
+        dataclasses.replace(graph, horizon=25)
