@@ -31,10 +31,11 @@ import threading
 import numba as nb
 import numpy as np
 from numba import types
+from numba.core import cgutils
 from numba.core.registry import CPUDispatcher as Dispatcher
 from numba.core.types.function_type import WrapperAddressProtocol
 from numba.experimental.function_type import _get_wrapper_address
-from numba.extending import typeof_impl
+from numba.extending import intrinsic, typeof_impl
 
 #: Compiled model functions of (x, u): dynamics f(x, u) and stage features h(x, u).
 STAGE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1], types.float64[:, ::1])
@@ -69,6 +70,22 @@ def contiguous(*arrays):
 #
 # numba sends ``@`` to BLAS, whose dispatch costs about a microsecond a call; at these sizes a loop is
 # ten to a hundred times faster, so every product below is one of these.
+
+@intrinsic
+def _unmanaged(typingctx, array):
+    """The same array without its memory manager (meminfo and parent null): it and its views are not
+    reference counted, and do not keep the memory alive, so the caller must hold the managed array for as
+    long as the alias is used (:func:`_sweep_steps` gets the aliases of arrays its caller holds)."""
+    def codegen(context, builder, signature, args):
+        source = context.make_array(signature.args[0])(context, builder, args[0])
+        alias = context.make_array(signature.return_type)(context, builder)
+        for field in ("nitems", "itemsize", "data", "shape", "strides"):
+            setattr(alias, field, getattr(source, field))
+        alias.meminfo = cgutils.get_null_value(alias.meminfo.type)
+        alias.parent = cgutils.get_null_value(alias.parent.type)
+        return alias._getvalue()
+    return array(array), codegen
+
 
 @_jit
 def mm(A, B):
@@ -1159,9 +1176,69 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
         noise_y[b] = np.eye(r) / alpha[b]
         have_Lp[b] = cholesky_into(P[b], Lp[b], 0) == 0
     stage_points = r > 0 and condition and not stage_affine
-    # Views of the per-start arrays are taken once per start and phase of a step, and results are stored
-    # element by element: each view costs a reference count up and down (atomic: ~10 ns, measured), which
-    # at ~70 views per step was a third of the sweep's time on the pendulum.
+    u = _unmanaged
+    _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, stage_affine, dyn_affine,
+                 (u(Q), u(F), u(c), u(low), u(high), u(expert), u(Kc), u(kc), u(Sc), u(mu_ol), u(S_ol), u(state_mean),
+                  u(whiten), u(E), u(y_star), u(xi), u(w_m), u(w_c), u(K_r), u(k_r)),
+                 (u(prior_mean), u(prior_cov), u(filt_mean), u(filt_cov), u(pred_mean), u(pred_cov), u(cross),
+                  u(lin_K), u(lin_k), u(lin_S), u(st_H), u(st_b), u(st_O), u(dyn_H), u(dyn_b), u(dyn_O), u(x_r),
+                  u(u_r)),
+                 (u(status), u(step), u(log_lik), u(m), u(P), u(Lp), u(mu), u(C), u(Lc), u(first), u(have_Lp),
+                  u(noise_y), u(riding)),
+                 (u(Xw), u(Ys), u(mu_s), u(S_s), u(C_s), u(e_s), u(G_s), u(G_d), u(L_s), u(w_s), u(W_s), u(mu_d),
+                  u(S_d), u(C_d), u(e_d), u(zero_r), u(zero_rr), u(zero_xx), u(K_e), u(k_e), u(S_e), u(delta_e),
+                  u(Xs_all), u(Us_all), u(Xd_all), u(Ud_all)),
+                 (Xs_all, Us_all, Xd_all, Ud_all))
+    for b in range(B):
+        if status[b] != 0:
+            continue
+        pred_mean[b, T] = m[b]
+        pred_cov[b, T] = P[b]
+        if rT > 0 and condition:
+            if term_affine:
+                mu_y, S_y, C_vy = affine_moments(E_T, np.zeros(rT), np.zeros((rT, rT)), m[b], P[b])
+            else:
+                XT = np.empty((xi_x.shape[0], dx))
+                points_into(m[b], Lp[b], xi_x, XT, True)
+                Z = _state(h_T, py_h_T, T, XT)
+                if not _shape_ok(Z, XT.shape[0], E_T.shape[1]):
+                    status[b], step[b] = 8, T
+                    continue
+                Y = mmt(Z, E_T)
+                mu_y, S_y, G_T = np.empty(rT), np.empty((rT, rT)), np.empty((dx, rT))
+                if not weighted_moments_into(xi_x, Y, 0, w_m_x, w_c_x, mu_y, S_y, G_T, np.empty(rT)):
+                    status[b], step[b] = 2, T
+                    continue
+                C_vy = np.empty((dx, rT))
+                root_times_into(Lp[b], G_T, C_vy, True)
+                linear_form_into(Lp[b], m[b], mu_y, S_y, G_T, tm_H[b, 0], tm_b[b, 0], tm_O[b, 0])
+            info, ll = condition_on_measurement_into(m[b], P[b], mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha[b],
+                                                     np.zeros((rT, rT)), np.empty(rT), np.empty((rT, dx)))
+            if info != 0:
+                status[b], step[b] = (3 if np.isfinite(S_y).all() else 6), T
+                continue
+            log_lik[b] += ll
+    return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, m, P),
+            (lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O),
+            (x_r, u_r), log_lik, status, step)
+
+
+@_jit
+def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, stage_affine, dyn_affine, inputs,
+                 outputs, state, work, managed):
+    """The time loop of :func:`_forward_sweep`, on unmanaged aliases of its arrays (:func:`_unmanaged`: the
+    caller owns them), so that the views and the inlined kernels' arguments cost no reference counts
+    (numba's are atomic, ~5 ns each way: measured at ~108 per step, a third of the pendulum's sweep). The
+    model functions get the managed buffers (``managed``), so that what a Python function is handed is an
+    ordinary array."""
+    (Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, xi, w_m, w_c, K_r,
+     k_r) = inputs
+    (prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, lin_K, lin_k, lin_S, st_H, st_b,
+     st_O, dyn_H, dyn_b, dyn_O, x_r, u_r) = outputs
+    status, step, log_lik, m, P, Lp, mu, C, Lc, first, have_Lp, noise_y, riding = state
+    (Xw, Ys, mu_s, S_s, C_s, e_s, G_s, G_d, L_s, w_s, W_s, mu_d, S_d, C_d, e_d, zero_r, zero_rr, zero_xx, K_e,
+     k_e, S_e, delta_e, Xs_all, Us_all, Xd_all, Ud_all) = work
+    Xs_m, Us_m, Xd_m, Ud_m = managed
     for t in range(T):
         rows = 0
         for b in range(B):  # the control prior; the stage cost's points
@@ -1191,7 +1268,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                 first[b] = rows
                 rows += n
         if stage_points and rows > 0:
-            Z = _stage(h, py_h, 1, t, Xs_all[:rows], Us_all[:rows])
+            Z = _stage(h, py_h, 1, t, Xs_m[:rows], Us_m[:rows])
             if not _shape_ok(Z, rows, E.shape[2]):
                 _fail_all(status, step, 8, t)
         rows = 0
@@ -1248,7 +1325,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
         for i in range(rows):
             for j in range(du):
                 Ud[i, j] = min(max(Ud[i, j], low[j]), high[j])
-        Y = _stage(f, py_f, 0, t, Xd, Ud)
+        Y = _stage(f, py_f, 0, t, Xd_m[:rows], Ud_m[:rows])
         if not _shape_ok(Y, rows, dx):
             _fail_all(status, step, 9, t)
         for b in range(B):  # the dynamics' moments and the prediction
@@ -1270,38 +1347,6 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
                 status[b], step[b] = (4 if np.isfinite(Pb).all() else 7), t + 1
                 continue
             have_Lp[b] = True
-    for b in range(B):
-        if status[b] != 0:
-            continue
-        pred_mean[b, T] = m[b]
-        pred_cov[b, T] = P[b]
-        if rT > 0 and condition:
-            if term_affine:
-                mu_y, S_y, C_vy = affine_moments(E_T, np.zeros(rT), np.zeros((rT, rT)), m[b], P[b])
-            else:
-                XT = np.empty((xi_x.shape[0], dx))
-                points_into(m[b], Lp[b], xi_x, XT, True)
-                Z = _state(h_T, py_h_T, T, XT)
-                if not _shape_ok(Z, XT.shape[0], E_T.shape[1]):
-                    status[b], step[b] = 8, T
-                    continue
-                Y = mmt(Z, E_T)
-                mu_y, S_y, G_T = np.empty(rT), np.empty((rT, rT)), np.empty((dx, rT))
-                if not weighted_moments_into(xi_x, Y, 0, w_m_x, w_c_x, mu_y, S_y, G_T, np.empty(rT)):
-                    status[b], step[b] = 2, T
-                    continue
-                C_vy = np.empty((dx, rT))
-                root_times_into(Lp[b], G_T, C_vy, True)
-                linear_form_into(Lp[b], m[b], mu_y, S_y, G_T, tm_H[b, 0], tm_b[b, 0], tm_O[b, 0])
-            info, ll = condition_on_measurement_into(m[b], P[b], mu_y, S_y, C_vy, y_T, np.eye(rT) / alpha[b],
-                                                     np.zeros((rT, rT)), np.empty(rT), np.empty((rT, dx)))
-            if info != 0:
-                status[b], step[b] = (3 if np.isfinite(S_y).all() else 6), T
-                continue
-            log_lik[b] += ll
-    return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, m, P),
-            (lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O),
-            (x_r, u_r), log_lik, status, step)
 
 
 @_inline
