@@ -762,6 +762,9 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
     du = d - dx
     ncol = dx + d + 1
     rows = A.shape[1]
+    # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
+    F, c, Q, Kp, kp, Sp, A, r = (_unmanaged(F), _unmanaged(c), _unmanaged(Q), _unmanaged(Kp), _unmanaged(kp),
+                                 _unmanaged(Sp), _unmanaged(A), _unmanaged(r))
     K = np.empty((T, du, dx))
     k = np.empty((T, du))
     Spi = np.empty((T, du, du))
@@ -1505,6 +1508,8 @@ def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, py
     call the :func:`python_functions` block's Python h (h_T) instead."""
     S, d = mean.shape
     n = xi.shape[0]
+    # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
+    E, target, mean, cov = _unmanaged(E), _unmanaged(target), _unmanaged(mean), _unmanaged(cov)
     out = np.empty(S)
     L, X = np.zeros((d, d)), np.empty((n, d))
     Xx, U = np.empty((n, dx)), np.empty((n, d - dx))
