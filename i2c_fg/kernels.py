@@ -47,7 +47,6 @@ STATE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1])
 RANK_TOL = 1e-10
 
 _jit = nb.njit(cache=True, nogil=True)
-_inline = nb.njit(cache=True, nogil=True, inline="always")
 
 #: At or above this many points, a step's products over the points go to BLAS (numba's np.dot) instead of
 #: loops: a loop over a point's few entries runs at a fraction of BLAS's flop rate (measured at 16,384
@@ -163,7 +162,7 @@ def cholesky(A):
     return L, cholesky_into(A, L, 0)
 
 
-@_inline
+@_jit
 def cholesky_into(A, L, known):
     """L L^T = A into L (lower; its strict upper triangle zeroed), reading A's lower triangle (A may be L):
     info (0, or the failing leading minor). ``known``: L's leading [known, known] block already holds the
@@ -357,7 +356,7 @@ def condition_on_prior(m, P, K, k, Sigma):
     return mu, C
 
 
-@_inline
+@_jit
 def condition_on_prior_into(m, P, K, k, Sigma, mu, C):
     """:func:`condition_on_prior` into mu [d], C [d, d]."""
     dx, du = m.shape[0], k.shape[0]
@@ -395,7 +394,7 @@ def expert_gaussian(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten):
     return Ko, ko, So
 
 
-@_inline
+@_jit
 def expert_gaussian_into(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten, Ko, ko, So, delta):
     """:func:`expert_gaussian` into Ko [du, dx], ko [du], So [du, du] (delta [du]: work space), allocating
     nothing (it runs at every step of the forward sweep)."""
@@ -427,7 +426,7 @@ def points_from_root(m, L, xi):
     return X
 
 
-@_inline
+@_jit
 def points_into(m, L, xi, X, lower):
     """m + L xi_i into X [n, d]; ``lower``: L is lower triangular (column b has rows >= b only). The unit
     points' zero coordinates are skipped: a cubature or unscented point has one, so it costs O(d)."""
@@ -448,7 +447,7 @@ def points_into(m, L, xi, X, lower):
                     X[i, a] += L[a, b] * x
 
 
-@_inline
+@_jit
 def times_transpose_into(Z, first, E, Y):
     """Y = Z_n E^T for the n = Y.shape[0] rows of Z [N, k] from row ``first`` on and E [r, k] into Y [n, r]
     (the cost rows of the features)."""
@@ -478,7 +477,7 @@ def weighted_moments(R, xi, Y, w_m, w_c):
     return mu, S, C, finite
 
 
-@_inline
+@_jit
 def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
     """mu [dy], S [dy, dy] and G = sum w_c xi_i (y_i - mu)^T [d, dy] from the unit points xi [n, d] and
     the images Y of their points (its n rows from row ``first`` on; e [dy]: work space): finite. G is the
@@ -525,7 +524,7 @@ def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
     return math.isfinite(total)
 
 
-@_inline
+@_jit
 def root_times_into(R, G, C, lower):
     """C = R G (R [d, d]; ``lower``: R is lower triangular): the cross-covariance from root coordinates."""
     d, dy = G.shape
@@ -546,7 +545,7 @@ def affine_moments(H, b, Omega, mu, C):
     return mu_y, S_y, C_vy
 
 
-@_inline
+@_jit
 def affine_moments_into(H, b, Omega, mu, C, mu_y, S_y, C_vy):
     """:func:`affine_moments` into mu_y [dy], S_y [dy, dy], C_vy [d, dy]."""
     dy, d = H.shape
@@ -579,7 +578,7 @@ def condition_on_measurement(mu, C, mu_y, S_y, C_vy, target, R):
     return mu, C, target - mu_y, L, info
 
 
-@_inline
+@_jit
 def condition_on_measurement_into(mu, C, mu_y, S_y, C_vy, target, R, L, w, W):
     """:func:`condition_on_measurement` in place on (mu, C), in whitened form: L = chol(S_y + R),
     W = L^-1 C_vy^T, w = L^-1 v for the innovation v = target - mu_y; mu += W^T w, C -= W^T W. L [dy, dy]
@@ -642,7 +641,7 @@ def predict(mu_y, S_y, C_vy, Q):
     return m, P, cross, info
 
 
-@_inline
+@_jit
 def predict_into(mu_y, S_y, C_vy, Q, m, P, cross, L):
     """:func:`predict` into m [dx], P [dx, dx], cross [dx, d] and P's Cholesky factor L [dx, dx]: info."""
     d, dx = C_vy.shape
@@ -677,7 +676,7 @@ def linear_form(L, m, mu_y, S_y, C_xy):
     return H, b, Omega
 
 
-@_inline
+@_jit
 def linear_form_into(L, m, mu_y, S_y, G, H, b, Omega):
     """The statistical linearisation from the root coordinates G = L^-1 C_xy [dx, dy] of the
     cross-covariance (:func:`weighted_moments_into` of points m + L xi_i; L the lower Cholesky factor of
@@ -1230,7 +1229,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
 def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, stage_affine, dyn_affine, inputs,
                  outputs, state, work, managed):
     """The time loop of :func:`_forward_sweep`, on unmanaged aliases of its arrays (:func:`_unmanaged`: the
-    caller owns them), so that the views and the inlined kernels' arguments cost no reference counts
+    caller owns them), so that the views and the kernels' arguments cost no reference counts
     (numba's are atomic, ~5 ns each way: measured at ~108 per step, a third of the pendulum's sweep). The
     model functions get the managed buffers (``managed``), so that what a Python function is handed is an
     ordinary array."""
@@ -1352,7 +1351,7 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
             have_Lp[b] = True
 
 
-@_inline
+@_jit
 def _fail_all(status, step, code, t):
     """Every start still running fails with ``code`` at step t (a model function's output was wrong)."""
     for b in range(status.shape[0]):
@@ -1360,7 +1359,7 @@ def _fail_all(status, step, code, t):
             status[b], step[b] = code, t
 
 
-@_inline
+@_jit
 def _factor(C, L, Lp, reuse, dx):
     """chol(C) into L: with ``reuse``, C's leading [dx, dx] block is the predicted covariance whose factor Lp
     holds (its columns are copied, the rest computed): info."""
@@ -1372,7 +1371,7 @@ def _factor(C, L, Lp, reuse, dx):
     return cholesky_into(C, L, 0)
 
 
-@_inline
+@_jit
 def _split_into(X, Xx, U, first, dx):
     """Rows first.. first + n of Xx and U: the x and u parts of X [n, d]."""
     n, d = X.shape
@@ -1383,14 +1382,14 @@ def _split_into(X, Xx, U, first, dx):
             U[first + i, j] = X[i, dx + j]
 
 
-@_inline
+@_jit
 def _put_vector(dst, b, t, src):
     """dst[b, t] = src, element by element (no view of dst)."""
     for i in range(src.shape[0]):
         dst[b, t, i] = src[i]
 
 
-@_inline
+@_jit
 def _put_matrix(dst, b, t, src):
     """dst[b, t] = src, element by element (no view of dst)."""
     for i in range(src.shape[0]):
@@ -1704,7 +1703,7 @@ def _state(fn, python, t, x):
     return fn(x)
 
 
-@_inline
+@_jit
 def _shape_ok(y, n, width):
     """A model function's output is [n, width] (a numba function that raised returns a [0, 0] array)."""
     return y.shape[0] == n and y.shape[1] == width
