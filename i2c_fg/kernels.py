@@ -508,9 +508,9 @@ def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
         w = w_c[i]
         for a in range(dy):
             e[a] = Y[first + i, a] - mu[a]
-        for a in range(dy):
+        for a in range(dy):  # whole rows (a loop of fixed length vectorises; the triangle would not)
             we = w * e[a]
-            for b in range(a, dy):
+            for b in range(dy):
                 S[a, b] += we * e[b]
         for a in range(d):
             x = xi[i, a]
@@ -518,7 +518,7 @@ def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
                 wx = w * x
                 for b in range(dy):
                     G[a, b] += wx * e[b]
-    for a in range(dy):
+    for a in range(dy):  # the upper triangle's sums, as the triangle alone would give them
         for b in range(a):
             S[a, b] = S[b, a]
     return math.isfinite(total)
@@ -593,14 +593,17 @@ def condition_on_measurement_into(mu, C, mu_y, S_y, C_vy, target, R, L, w, W):
     if info != 0:
         return info, 0.0
     logdet = 0.0
-    for i in range(dy):
+    for i in range(dy):  # forward substitution a row of W at a time (row operations vectorise)
         inv = 1.0 / L[i, i]
         logdet += math.log(L[i, i])
         for c in range(d):
-            s = C_vy[c, i]
-            for k in range(i):
-                s -= L[i, k] * W[k, c]
-            W[i, c] = s * inv
+            W[i, c] = C_vy[c, i]
+        for k in range(i):
+            l = L[i, k]
+            for c in range(d):
+                W[i, c] -= l * W[k, c]
+        for c in range(d):
+            W[i, c] = W[i, c] * inv
         s = w[i]
         for k in range(i):
             s -= L[i, k] * w[k]
@@ -613,12 +616,14 @@ def condition_on_measurement_into(mu, C, mu_y, S_y, C_vy, target, R, L, w, W):
         for i in range(dy):
             s += W[i, a] * w[i]
         mu[a] += s
-        for b in range(a + 1):
-            s = C[a, b]
-            for i in range(dy):
-                s -= W[i, a] * W[i, b]
-            C[a, b] = s
-            C[b, a] = s
+    for a in range(d):  # C's lower triangle, both halves after it (C -= W^T W by rank-one row updates)
+        for b in range(a):
+            C[b, a] = C[a, b]
+    for i in range(dy):
+        for a in range(d):
+            wa = W[i, a]
+            for b in range(d):
+                C[a, b] -= wa * W[i, b]
     return 0, -0.5 * (quad + 2.0 * logdet + dy * math.log(2.0 * math.pi))
 
 
@@ -681,25 +686,32 @@ def linear_form_into(L, m, mu_y, S_y, G, H, b, Omega):
     """The statistical linearisation from the root coordinates G = L^-1 C_xy [dx, dy] of the
     cross-covariance (:func:`weighted_moments_into` of points m + L xi_i; L the lower Cholesky factor of
     P): H = C_xy^T P^-1 = G^T L^-1 [dy, dx], b = mu_y - H m [dy], Omega = S_y - H C_xy = S_y - G^T G
-    [dy, dy] (symmetric by construction), into H, b, Omega."""
+    [dy, dy] (symmetric by construction), into H, b, Omega. G is overwritten (with H^T L_ii, work space).
+    The loops run along rows (rank-one updates and row operations of fixed length, which vectorise); each
+    entry's sum is taken in the same order as the dot-product form would."""
     dx, dy = G.shape
-    for p in range(dy):  # row p of H: L^-T G[:, p], one back substitution
-        for i in range(dx - 1, -1, -1):
-            s = G[i, p]
-            for k in range(i + 1, dx):
-                s -= L[k, i] * H[p, k]
-            H[p, i] = s / L[i, i]
+    for p in range(dy):
+        for q in range(dy):
+            Omega[p, q] = 0.5 * (S_y[p, q] + S_y[q, p])
+    for i in range(dx):  # Omega -= G_i^T G_i, row i of G at a time
+        for p in range(dy):
+            g = G[i, p]
+            for q in range(dy):
+                Omega[p, q] -= g * G[i, q]
+    for i in range(dx - 1, -1, -1):  # H^T = L^-T G by back substitution, a row of H^T at a time (in G)
+        for k in range(i + 1, dx):
+            l = L[k, i]
+            for p in range(dy):
+                G[i, p] -= l * G[k, p]
+        inv_ii = L[i, i]
+        for p in range(dy):
+            G[i, p] = G[i, p] / inv_ii
+    for p in range(dy):
         s = mu_y[p]
         for i in range(dx):
-            s -= H[p, i] * m[i]
+            H[p, i] = G[i, p]
+            s -= G[i, p] * m[i]
         b[p] = s
-    for p in range(dy):
-        for q in range(p + 1):
-            s = 0.5 * (S_y[p, q] + S_y[q, p])
-            for i in range(dx):
-                s -= G[i, p] * G[i, q]
-            Omega[p, q] = s
-            Omega[q, p] = s
 
 
 @_jit
