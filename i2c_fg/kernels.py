@@ -73,8 +73,9 @@ def contiguous(*arrays):
 @intrinsic
 def _unmanaged(typingctx, array):
     """The same array without its memory manager (meminfo and parent null): it and its views are not
-    reference counted, and do not keep the memory alive, so the caller must hold the managed array for as
-    long as the alias is used (:func:`_sweep_steps` gets the aliases of arrays its caller holds)."""
+    reference counted and do not keep the memory alive, so only take it of a function's argument (which
+    the caller holds until the call returns) and never let it out of that call: numba frees a local array
+    at its last use, which may be the call that makes the alias."""
     def codegen(context, builder, signature, args):
         source = context.make_array(signature.args[0])(context, builder, args[0])
         alias = context.make_array(signature.return_type)(context, builder)
@@ -703,9 +704,9 @@ def linear_form_into(L, m, mu_y, S_y, G, H, b, Omega):
             l = L[k, i]
             for p in range(dy):
                 G[i, p] -= l * G[k, p]
-        inv_ii = L[i, i]
+        l_ii = L[i, i]
         for p in range(dy):
-            G[i, p] = G[i, p] / inv_ii
+            G[i, p] = G[i, p] / l_ii
     for p in range(dy):
         s = mu_y[p]
         for i in range(dx):
@@ -1190,19 +1191,14 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
         noise_y[b] = np.eye(r) / alpha[b]
         have_Lp[b] = cholesky_into(P[b], Lp[b], 0) == 0
     stage_points = r > 0 and condition and not stage_affine
-    u = _unmanaged
     _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, stage_affine, dyn_affine,
-                 (u(Q), u(F), u(c), u(low), u(high), u(expert), u(Kc), u(kc), u(Sc), u(mu_ol), u(S_ol), u(state_mean),
-                  u(whiten), u(E), u(y_star), u(xi), u(w_m), u(w_c), u(K_r), u(k_r)),
-                 (u(prior_mean), u(prior_cov), u(filt_mean), u(filt_cov), u(pred_mean), u(pred_cov), u(cross),
-                  u(lin_K), u(lin_k), u(lin_S), u(st_H), u(st_b), u(st_O), u(dyn_H), u(dyn_b), u(dyn_O), u(x_r),
-                  u(u_r)),
-                 (u(status), u(step), u(log_lik), u(m), u(P), u(Lp), u(mu), u(C), u(Lc), u(first), u(have_Lp),
-                  u(noise_y), u(riding)),
-                 (u(Xw), u(Ys), u(mu_s), u(S_s), u(C_s), u(e_s), u(G_s), u(G_d), u(L_s), u(w_s), u(W_s), u(mu_d),
-                  u(S_d), u(C_d), u(e_d), u(zero_r), u(zero_rr), u(zero_xx), u(K_e), u(k_e), u(S_e), u(delta_e),
-                  u(Xs_all), u(Us_all), u(Xd_all), u(Ud_all)),
-                 (Xs_all, Us_all, Xd_all, Ud_all))
+                 (Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, xi, w_m, w_c,
+                  K_r, k_r),
+                 (prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, lin_K, lin_k, lin_S, st_H,
+                  st_b, st_O, dyn_H, dyn_b, dyn_O, x_r, u_r),
+                 (status, step, log_lik, m, P, Lp, mu, C, Lc, first, have_Lp, noise_y, riding),
+                 (Xw, Ys, mu_s, S_s, C_s, e_s, G_s, G_d, L_s, w_s, W_s, mu_d, S_d, C_d, e_d, zero_r, zero_rr, zero_xx,
+                  K_e, k_e, S_e, delta_e, Xs_all, Us_all, Xd_all, Ud_all))
     for b in range(B):
         if status[b] != 0:
             continue
@@ -1239,20 +1235,34 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
 
 @_jit
 def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, stage_affine, dyn_affine, inputs,
-                 outputs, state, work, managed):
-    """The time loop of :func:`_forward_sweep`, on unmanaged aliases of its arrays (:func:`_unmanaged`: the
-    caller owns them), so that the views and the kernels' arguments cost no reference counts
-    (numba's are atomic, ~5 ns each way: measured at ~108 per step, a third of the pendulum's sweep). The
-    model functions get the managed buffers (``managed``), so that what a Python function is handed is an
-    ordinary array."""
+                 outputs, state, work):
+    """The time loop of :func:`_forward_sweep` (its arrays in four tuples), on unmanaged aliases of them
+    (:func:`_unmanaged`), so that the views and the kernels' arguments cost no reference counts (numba's are
+    atomic, ~5 ns each way: measured at ~108 per step, a third of the pendulum's sweep). The aliases are
+    taken here, of arguments: the caller's tuples hold the managed arrays until this call returns. The model
+    functions get the managed buffers, so that what a Python function is handed is an ordinary array."""
+    u = _unmanaged
     (Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, xi, w_m, w_c, K_r,
      k_r) = inputs
+    Q, F, c, low, high, expert, Kc, kc, Sc = u(Q), u(F), u(c), u(low), u(high), u(expert), u(Kc), u(kc), u(Sc)
+    mu_ol, S_ol, state_mean, whiten, E, y_star = u(mu_ol), u(S_ol), u(state_mean), u(whiten), u(E), u(y_star)
+    xi, w_m, w_c, K_r, k_r = u(xi), u(w_m), u(w_c), u(K_r), u(k_r)
     (prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, lin_K, lin_k, lin_S, st_H, st_b,
      st_O, dyn_H, dyn_b, dyn_O, x_r, u_r) = outputs
+    prior_mean, prior_cov, filt_mean, filt_cov = u(prior_mean), u(prior_cov), u(filt_mean), u(filt_cov)
+    pred_mean, pred_cov, cross, lin_K, lin_k, lin_S = u(pred_mean), u(pred_cov), u(cross), u(lin_K), u(lin_k), u(lin_S)
+    st_H, st_b, st_O, dyn_H, dyn_b, dyn_O = u(st_H), u(st_b), u(st_O), u(dyn_H), u(dyn_b), u(dyn_O)
+    x_r, u_r = u(x_r), u(u_r)
     status, step, log_lik, m, P, Lp, mu, C, Lc, first, have_Lp, noise_y, riding = state
+    status, step, log_lik, m, P, Lp, mu = u(status), u(step), u(log_lik), u(m), u(P), u(Lp), u(mu)
+    C, Lc, first, have_Lp, noise_y, riding = u(C), u(Lc), u(first), u(have_Lp), u(noise_y), u(riding)
     (Xw, Ys, mu_s, S_s, C_s, e_s, G_s, G_d, L_s, w_s, W_s, mu_d, S_d, C_d, e_d, zero_r, zero_rr, zero_xx, K_e,
-     k_e, S_e, delta_e, Xs_all, Us_all, Xd_all, Ud_all) = work
-    Xs_m, Us_m, Xd_m, Ud_m = managed
+     k_e, S_e, delta_e, Xs_m, Us_m, Xd_m, Ud_m) = work
+    Xw, Ys, mu_s, S_s, C_s, e_s, G_s, G_d = u(Xw), u(Ys), u(mu_s), u(S_s), u(C_s), u(e_s), u(G_s), u(G_d)
+    L_s, w_s, W_s, mu_d, S_d, C_d, e_d = u(L_s), u(w_s), u(W_s), u(mu_d), u(S_d), u(C_d), u(e_d)
+    zero_r, zero_rr, zero_xx = u(zero_r), u(zero_rr), u(zero_xx)
+    K_e, k_e, S_e, delta_e = u(K_e), u(k_e), u(S_e), u(delta_e)
+    Xs_all, Us_all, Xd_all, Ud_all = u(Xs_m), u(Us_m), u(Xd_m), u(Ud_m)
     for t in range(T):
         rows = 0
         for b in range(B):  # the control prior; the stage cost's points

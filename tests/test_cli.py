@@ -211,10 +211,11 @@ def test_ctrl_c_during_the_solve_prints_one_line_and_writes_nothing(tmp_path):
     out = tmp_path / "run"
     proc = _interrupt_after(["solve", "pendulum", "--out", str(out)], "iter    3/", tmp_path)
     assert proc.returncode == 130, proc.stderr
-    # an iteration takes ~1 ms: progress lines may still come before the signal lands; then exactly one line
+    # an iteration takes ~1 ms: the solve's own lines may still come before the signal lands; then exactly
+    # one line, the last, and no traceback
     lines = proc.stderr.strip().splitlines()
-    assert all(line.startswith("iter ") for line in lines[:-1]), proc.stderr
-    assert lines[-1] == "i2c-fg: interrupted; nothing written"
+    assert lines[-1] == "i2c-fg: interrupted; nothing written", proc.stderr
+    assert lines.count(lines[-1]) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert not out.exists()
     no_leftovers(tmp_path)
 
@@ -236,8 +237,8 @@ def test_ctrl_c_during_a_study_leaves_no_partial_output(tmp_path):
     proc = _interrupt_after(["study", "inference", "--quick", "--out", str(out)], "1/4", tmp_path)
     assert proc.returncode == 130, proc.stderr
     lines = proc.stderr.strip().splitlines()  # a later stage's line may come before the signal lands
-    assert all(re.match(r"\d+/4 ", line) for line in lines[:-1]), proc.stderr
-    assert lines[-1] == "i2c-fg: interrupted; nothing written"
+    assert lines[-1] == "i2c-fg: interrupted; nothing written", proc.stderr
+    assert lines.count(lines[-1]) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert not out.exists()
     no_leftovers(tmp_path)
 
