@@ -161,8 +161,9 @@ ALPHA_UPDATES: dict[str, Callable[[], AlphaUpdate]] = {
 
 def open_loop_prior(posterior: Posterior, prior) -> LinearGaussianPolicy:
     """The posterior u-marginals N(mu_u,t, Sigma_uu,t), ignoring the state."""
-    return LinearGaussianPolicy.open_loop(posterior.action_mean, posterior.action_cov, posterior.horizon,
-                                          posterior.dim_x)
+    T, du = posterior.action_mean.shape
+    return LinearGaussianPolicy._of(np.zeros((T, du, posterior.dim_x)), np.array(posterior.action_mean, order="C"),
+                                    np.array(posterior.action_cov, order="C"))
 
 
 def feedback_prior(posterior: Posterior, prior) -> LinearGaussianPolicy:
@@ -174,8 +175,8 @@ def expert_prior(posterior: Posterior, prior) -> ExpertPolicy:
     """The expert mixture of the posterior conditional and the u-marginals, weighted by the plausibility
     p_CL = exp(-d/2) of x under the smoothed state marginals."""
     dx = posterior.dim_x
-    return ExpertPolicy(posterior.policy(), open_loop_prior(posterior, prior), posterior.mean[:, :dx],
-                        posterior.cov[:, :dx, :dx])
+    state_mean, state_cov = np.array(posterior.mean[:, :dx], order="C"), np.array(posterior.cov[:, :dx, :dx], order="C")
+    return ExpertPolicy._of(posterior.policy(), open_loop_prior(posterior, prior), state_mean, state_cov)
 
 
 def keep_prior(posterior: Posterior, prior):
@@ -429,8 +430,25 @@ class _Run:
         self.phases: list[str] = []
         self.graph = solver.graph
         self.ahead = None  # (prior, alpha, graph, E-step answer) computed ahead for the next iteration
-        self.result = self.best = None
+        self._latest = self._best = None  # (I2CResult without its history, the number of records it has)
         self.covariance = self.task.terminal_distribution is not None
+
+    @property
+    def result(self) -> I2CResult | None:
+        """The result of the last iteration (None before one)."""
+        return self._with_history(self._latest)
+
+    @property
+    def best(self) -> I2CResult | None:
+        """The result of the iteration with the highest log p(z* | alpha) so far (None before one)."""
+        return self._with_history(self._best)
+
+    def _with_history(self, kept) -> I2CResult | None:
+        if kept is None:
+            return None
+        result, n = kept
+        columns = np.array(self.records[:n], dtype=np.float64).T
+        return result._replace(history=History(*columns, phase=np.array(self.phases[:n])))
 
     def out_of_time(self) -> bool:
         return self.max_time is not None and time.perf_counter() - self.started > self.max_time
@@ -508,12 +526,12 @@ class _Run:
         self.graph = graph
         self.records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed, beta, kl, achieved))
         self.phases.append(phase)
-        columns = np.array(self.records, dtype=np.float64).T
-        history = History(*columns, phase=np.array(self.phases))
         kept = graph.without_terminal_distribution() if self.covariance else graph
-        self.result = I2CResult(posterior.policy(), posterior, history, new_alpha, new_prior, kept, fwd.linearization)
-        if self.best is None or not posterior.log_likelihood <= self.best.posterior.log_likelihood:
-            self.best = self.result
+        # the history is formed when a result is handed out (result_of): forming it here made an iteration O(i)
+        self._latest = (I2CResult(posterior.policy(), posterior, None, new_alpha, new_prior, kept, fwd.linearization),
+                        len(self.records))
+        if self._best is None or not posterior.log_likelihood <= self._best[0].posterior.log_likelihood:
+            self._best = self._latest
         if self.progress:
             extra = f"  beta {beta:8.4g}  KL(x_T) {kl:10.4g}" if self.covariance else ""
             phase_tag = "" if phase == "em" else f" {phase}"

@@ -43,6 +43,7 @@ well-conditioned problems.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -503,8 +504,8 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
     alphas = np.array([float(g.alpha) for g in graphs])
     starts = [kernels.contiguous(g.initial.target(0), g.initial.noise(0, g.alpha)) for g in graphs]
     controls = [_control_arrays(g.factors[plan.control]) for g in graphs]
-    stacked = [np.ascontiguousarray(np.stack(column)) for column in zip(*(a[1:] for a in controls))]
-    arguments = (np.stack([m for m, _ in starts]), np.stack([P for _, P in starts]), Q, F, c, low, high,
+    stacked = [_stack(column) for column in zip(*(a[1:] for a in controls))]
+    arguments = (_stack([m for m, _ in starts]), _stack([P for _, P in starts]), Q, F, c, low, high,
                  np.array([a.expert for a in controls]), *stacked, E, y_star, E_T, y_T, alphas, *plan.rule_tau,
                  *plan.rule_x, bool(condition))
     rolled = None
@@ -514,7 +515,7 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
             if (rollout[0].shape, rollout[1].shape, rollout[2].shape) != ((dx,), (T, du, dx), (T, du)):
                 raise ValueError(f"rollout must be (x0 [{dx}], K [{T}, {du}, {dx}], k [{T}, {du}]), got shapes "
                                  f"{[list(a.shape) for a in rollout]}")
-        rolled = tuple(np.stack(column) for column in zip(*rolled))
+        rolled = tuple(_stack(column) for column in zip(*rolled))
     names = ("dynamics", "cost", "terminal cost")
     if plan.python is None:
         out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, rollout=rolled)
@@ -547,6 +548,12 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
                 g, plan, condition, [a[b] for a in messages], [a[b] for a in rec],
                 (x_r[b], u_r[b]) if x_r.shape[1] else None, log_lik[b])))  # affine dynamics: no rollout rode
     return results
+
+
+def _stack(arrays) -> np.ndarray:
+    """C-contiguous arrays stacked on a new leading axis (a single one: a view of it with that axis; the
+    compiled sweep reads its inputs and writes none of them)."""
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
 
 
 def _attempt_forward(graph, plan, condition, backend, rollout):
@@ -615,78 +622,68 @@ class Smoothed(NamedTuple):
     controller: LinearGaussianPolicy
 
 
-def _whitened_stack(H: np.ndarray, rhs: np.ndarray, cov: np.ndarray, steps, what: str):
-    """W_t H_t and W_t rhs_t with W_t = chol(cov_t)^-1 for a stack of steps."""
-    WH, Wr, info = kernels.whiten_stack(*kernels.contiguous(H, rhs, cov))
-    if info != 0:
-        raise _not_pd(f"{what} factor covariance", cov[info - 1], steps[info - 1])
-    return WH, Wr
-
-
 def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
     """The exact posterior of the linear graph ``lin`` by square-root information elimination (module
     docstring): the posterior controller from the triangular factors, then the marginals forward
     (:func:`i2c_fg.kernels.information_backward`)."""
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
-    d = dx + du
     alpha = graph.alpha
-    stage_rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (steps < T, W H over tau, W (y* - b))
-    terminal_rows: list[tuple[np.ndarray, np.ndarray]] = []
+    measured = []  # (family, its linear form, its step times, a stage step, the terminal step)
     control = dynamics = None
     for i, family in enumerate(graph.factors):
-        if family.kind == "measurement":
-            if lin[i] is None:
-                continue
-            steps = np.asarray(family.steps)
-            H, b, Omega = lin[i]
-            if family.is_cost:  # y* = E h + N(0, I / alpha), the targets stacked already
-                noise, target = np.eye(Omega.shape[-1]) / alpha, family.measurement.target
-            else:
-                noise = np.stack([family.noise(t, alpha) for t in steps])
-                target = np.stack([family.target(t) for t in steps])
-            WH, Wr = _whitened_stack(H, target - b, Omega + noise, steps, family.name)
-            on_x = family.on_state or H.shape[-1] == dx
-            stage = steps < T
-            if stage.any():
-                A = WH[stage]
-                if on_x:
-                    A = np.concatenate([A, np.zeros((A.shape[0], A.shape[1], du))], axis=2)
-                stage_rows.append((steps[stage], A, Wr[stage]))
-            if (~stage).any():
-                terminal_rows.append((WH[~stage][0][:, :dx], Wr[~stage][0]))
+        if family.kind == "measurement" and lin[i] is not None:
+            measured.append((family, lin[i], *_step_split(family.steps, T)))
         elif family.kind == "control":
             control = lin[i]
         elif family.kind == "dynamics":
             dynamics = (family, lin[i])
-    rows = sum(A.shape[1] for _, A, _ in stage_rows)
-    A, r = np.zeros((T, rows, d)), np.zeros((T, rows))
-    col = 0
-    for steps, Ai, ri in stage_rows:
-        n = Ai.shape[1]
-        A[steps, col:col + n], r[steps, col:col + n] = Ai, ri
-        col += n
-    A_T = np.vstack([a for a, _ in terminal_rows]) if terminal_rows else np.zeros((0, dx))
-    r_T = np.concatenate([b for _, b in terminal_rows]) if terminal_rows else np.zeros(0)
+    rows = sum(form.H.shape[1] for _, form, _, stage, _ in measured if len(stage))
+    rows_T = sum(form.H.shape[1] for _, form, _, _, terminal in measured if terminal)
+    A, r = np.zeros((T, rows, dx + du)), np.zeros((T, rows))
+    A_T, r_T = np.zeros((rows_T, dx)), np.zeros(rows_T)
+    col = col_T = 0
+    for family, (H, b, Omega), steps, stage, terminal in measured:
+        if family.is_cost:  # y* = E h + N(0, I / alpha), the targets stacked already
+            noise, target = (np.eye(Omega.shape[-1]) / alpha)[None], family.measurement.target
+        else:
+            noise = np.stack([family.noise(t, alpha) for t in steps])
+            target = np.stack([family.target(t) for t in steps])
+        info = kernels.whitened_rows_into(*kernels.contiguous(H, target, b, Omega, noise), steps, A, r, col, A_T,
+                                          r_T, col_T)
+        if info != 0:
+            raise _not_pd(f"{family.name} factor covariance", Omega[info - 1] + noise[min(info - 1, len(noise) - 1)],
+                          int(steps[info - 1]))
+        col, col_T = col + H.shape[1] * (len(stage) > 0), col_T + H.shape[1] * terminal
     dfam, dlin = dynamics
     Q = dlin.Omega + dfam.noise_cov
-    prior = graph.initial.prior
-    W0, info = kernels.whitening_stack(kernels.contiguous(prior.cov)[0][None])
-    if info != 0:
-        raise _not_pd("initial state factor covariance", prior.cov, 0)
-    W0 = W0[0]
+    if graph.initial.whitened is None:
+        raise _not_pd("initial state factor covariance", graph.initial.prior.cov, 0)
+    W0, w0 = graph.initial.whitened
     mean, cov, s, S, K, k, Spi, info = kernels.information_backward(*kernels.contiguous(
-        dlin.H, dlin.b, Q, control.H, control.b, control.Omega, A, r, A_T, r_T, W0, W0 @ prior.mean))
+        dlin.H, dlin.b, Q, control.H, control.b, control.Omega), A, r, A_T, r_T, W0, w0)
     if info > 0:
         raise _not_pd("control prior factor covariance", control.Omega[info - 1], info - 1)
     if info < 0:
         raise NumericalError("the smoothed initial state is not determined (singular information)", time_step=0)
     _check_finite(("smoothed covariance", cov), ("smoothed mean", mean))
-    return Smoothed(mean, cov, Gaussian(s, S), _policy(K, k, Spi))
+    return Smoothed(mean, cov, Gaussian._of(s, S), _policy(K, k, Spi))
+
+
+@functools.lru_cache(maxsize=64)
+def _step_split(steps, horizon: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A family's steps (a range or a tuple) as an index array, its stage steps (< T) and whether T is one of
+    them (formed once per family and horizon)."""
+    array = np.asarray(steps, dtype=np.int64)
+    stage = array[array < horizon]
+    for a in (array, stage):
+        a.setflags(write=False)
+    return array, stage, bool((array == horizon).any())
 
 
 def _policy(K, k, Spi) -> LinearGaussianPolicy:
+    """The posterior controller of a backward pass's fresh arrays (checked: :meth:`LinearGaussianPolicy._of`)."""
     try:
-        return LinearGaussianPolicy(K, k, Spi)
+        return LinearGaussianPolicy._of(*kernels.contiguous(K, k, Spi))
     except ValueError as error:  # a posterior conditional covariance that is not positive definite
         raise NumericalError(f"the posterior controller is not valid: {error}") from None
 
@@ -905,16 +902,15 @@ def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float)
     T, dx = graph.horizon, graph.dim_x
     expected = np.zeros(T + 1)
     for family in graph.costs:
-        steps = np.asarray(family.steps)
-        stage = steps < T
-        if stage.any():
-            mean, cov = smoothed.mean[steps[stage]], smoothed.cov[steps[stage]]
+        _, stage, terminal = _step_split(family.steps, T)
+        if len(stage):
+            mean, cov = smoothed.mean[stage], smoothed.cov[stage]
             if family.on_state:
                 mean, cov = mean[:, :dx], cov[:, :dx, :dx]
-            expected[steps[stage]] += _expected_cost(family, steps[stage], mean, cov, backend)
-        if (~stage).any():
-            expected[T] += _expected_cost(family, steps[~stage], smoothed.terminal.mean[None],
-                                          smoothed.terminal.cov[None], backend)[0]
+            expected[stage] += _expected_cost(family, stage, mean, cov, backend)
+        if terminal:
+            expected[T] += _expected_cost(family, (T,), smoothed.terminal.mean[None], smoothed.terminal.cov[None],
+                                          backend)[0]
     return Posterior(smoothed.mean, smoothed.cov, smoothed.terminal, expected, log_lik, graph.cost_rank,
                      smoothed.controller)
 

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.linalg import lapack
 
-from . import _checks
+from . import _checks, kernels
 
 
 class NotPositiveDefinite(np.linalg.LinAlgError):
@@ -44,6 +44,21 @@ class Gaussian:
         cov.setflags(write=False)
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "cov", cov)
+
+    @classmethod
+    def _of(cls, mean: np.ndarray, cov: np.ndarray) -> Gaussian:
+        """The Gaussian of arrays the library computed (float64, C-contiguous, writeable, mean [n], cov
+        [n, n], given up by the caller): the constructor's checks in one compiled pass when cov is positive
+        definite (else the constructor runs: a semi-definite cov passes, anything else raises its error)."""
+        if not kernels.all_valid(mean, mean[:0], cov[None], _checks.SYMMETRY_TOL):
+            return cls(mean, cov)
+        gaussian = object.__new__(cls)
+        cov = symmetrize(cov)
+        mean.setflags(write=False)
+        cov.setflags(write=False)
+        object.__setattr__(gaussian, "mean", mean)
+        object.__setattr__(gaussian, "cov", cov)
+        return gaussian
 
     @property
     def dim(self) -> int:

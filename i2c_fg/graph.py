@@ -52,9 +52,7 @@ class ControlGraph:
             if kinds.count(kind) != 1:
                 raise ValueError(f"a control graph needs exactly one {kind} family, got {kinds.count(kind)}")
         for f in self.factors:
-            if len(f.steps) and (min(f.steps) < 0 or max(f.steps) > self.horizon):
-                raise ValueError(f"the {f.kind} family has steps outside 0..{self.horizon}: "
-                                 f"{min(f.steps)}..{max(f.steps)}")
+            self._check_steps(f)
         order = sorted(range(len(self.factors)), key=lambda i: KIND_ORDER.index(kinds[i]))
         object.__setattr__(self, "factors", tuple(self.factors[i] for i in order))
 
@@ -73,10 +71,25 @@ class ControlGraph:
             factors.append(TerminalDistributionFactor(task.terminal_distribution, T))
         return cls(tuple(factors), float(alpha), T, dx, du)
 
+    def _check_steps(self, family) -> None:
+        steps = family.steps
+        if len(steps) and (min(steps) < 0 or max(steps) > self.horizon):
+            raise ValueError(f"the {family.kind} family has steps outside 0..{self.horizon}: "
+                             f"{min(steps)}..{max(steps)}")
+
     def with_prior(self, prior, alpha: float) -> ControlGraph:
-        """The same task with another control prior and alpha (no other factor is rebuilt)."""
-        factors = tuple(ControlPriorFactor(prior) if f.kind == "control" else f for f in self.factors)
-        return replace(self, factors=factors, alpha=float(alpha))
+        """The same task with another control prior and alpha (no other factor is rebuilt, nothing but the new
+        family is checked again, and what the graph formed of its families on first use is kept: EM makes a
+        graph per iteration)."""
+        control = ControlPriorFactor(prior)
+        self._check_steps(control)
+        graph = object.__new__(ControlGraph)
+        graph.__dict__.update(self.__dict__)  # the fields and the cached properties (the kinds stay in place)
+        if control.steps != self.control.steps:
+            graph.__dict__.pop("_steps", None)
+        object.__setattr__(graph, "factors", tuple(control if f.kind == "control" else f for f in self.factors))
+        object.__setattr__(graph, "alpha", float(alpha))
+        return graph
 
     def with_beta(self, beta: float) -> ControlGraph:
         """The graph with the terminal distribution tempered by exponent beta (covariance control's
@@ -129,7 +142,7 @@ class ControlGraph:
     def initial(self) -> InitialStateFactor:
         return self.family("initial")
 
-    @property
+    @functools.cached_property
     def costs(self) -> tuple:
         """The cost families (stage and terminal)."""
         return tuple(f for f in self.factors if f.is_cost)

@@ -292,6 +292,24 @@ def symmetric_definite(S, tol):
 
 
 @_jit
+def all_valid(a, b, S, tol):
+    """True when every entry of the vectors a and b and of the stack S [N, n, n] is finite and S passes
+    :func:`symmetric_definite`: the public constructors' checks of a policy (a = K, b = k flattened) or a
+    Gaussian in one compiled pass, for results the library made itself (on False the constructor runs and
+    names what is wrong)."""
+    for v in a:
+        if not math.isfinite(v):
+            return False
+    for v in b:
+        if not math.isfinite(v):
+            return False
+    for v in S.ravel():
+        if not math.isfinite(v):
+            return False
+    return symmetric_definite(S, tol)[2]
+
+
+@_jit
 def whitening_stack(S):
     """W_t = chol(S_t)^-1 (lower triangular) for a stack of symmetric matrices [T, n, n]: (W, info), info =
     1 + the first step whose S_t is not positive definite (0: none)."""
@@ -732,28 +750,48 @@ def linear_from_moments(mu_y, S_y, C_xy, m, P):
 
 
 @_jit
-def whiten_stack(H, rhs, cov):
-    """W_t H_t and W_t rhs_t with W_t = chol(cov_t)^-1 over a stack H [S, r, n], rhs [S, r], cov [S, r, r]:
-    (WH, Wr, info), info = 1 + the first step whose cov is not positive definite (0: none)."""
-    S, r, n = H.shape
-    WH = np.empty((S, r, n))
-    Wr = np.empty((S, r))
-    L = np.zeros((r, r))
+def whitened_rows_into(H, target, b, cov, noise, steps, A, r, col, A_T, r_T, col_T):
+    """A measurement family's whitened rows W_s [H_s | target_s - b_s], W_s = chol(cov_s + noise_s)^-1, for
+    each of its steps s (time steps[s]; noise [1, rows, rows], the same at every step, or [S, rows, rows]),
+    written where the backward pass reads them: rows col.. of A[t] and r[t] when t < T = A.shape[0] (H over
+    tau, or over x with the u columns left as they are, zero), rows col_T.. of A_T and r_T (over x) when
+    t = T. Returns 1 + the first step index s whose covariance is not positive definite (0: none)."""
+    S, m, n = H.shape
+    T, dx = A.shape[0], A_T.shape[1]
+    C = np.empty((m, m))
+    L = np.zeros((m, m))
+    WH = np.empty((m, n))
+    Wr = np.empty(m)
     for s in range(S):
-        if cholesky_into(cov[s], L, 0) != 0:
-            return WH, Wr, s + 1
-        for i in range(r):
+        e = 0 if noise.shape[0] == 1 else s
+        for i in range(m):
+            for j in range(m):
+                C[i, j] = cov[s, i, j] + noise[e, i, j]
+        if cholesky_into(C, L, 0) != 0:
+            return s + 1
+        for i in range(m):
             inv = 1.0 / L[i, i]
             for c in range(n):
                 v = H[s, i, c]
                 for k in range(i):
-                    v -= L[i, k] * WH[s, k, c]
-                WH[s, i, c] = v * inv
-            v = rhs[s, i]
+                    v -= L[i, k] * WH[k, c]
+                WH[i, c] = v * inv
+            v = target[s, i] - b[s, i]
             for k in range(i):
-                v -= L[i, k] * Wr[s, k]
-            Wr[s, i] = v * inv
-    return WH, Wr, 0
+                v -= L[i, k] * Wr[k]
+            Wr[i] = v * inv
+        t = steps[s]
+        if t < T:
+            for i in range(m):
+                for c in range(n):
+                    A[t, col + i, c] = WH[i, c]
+                r[t, col + i] = Wr[i]
+        else:
+            for i in range(m):
+                for c in range(dx):
+                    A_T[col_T + i, c] = WH[i, c]
+                r_T[col_T + i] = Wr[i]
+    return 0
 
 
 # --- the square-root information backward pass ----------------------------------------------------

@@ -44,6 +44,20 @@ class LinearGaussianPolicy:
             object.__setattr__(self, name, value)
 
     @classmethod
+    def _of(cls, K: np.ndarray, k: np.ndarray, cov: np.ndarray) -> LinearGaussianPolicy:
+        """The policy of arrays the library computed (float64, C-contiguous, writeable, of the right shapes,
+        and given up by the caller: they become the policy's own, read-only): the constructor's checks in one
+        compiled pass (finite, symmetric, positive definite); on a failure the constructor runs and raises
+        its error."""
+        if not kernels.all_valid(K.reshape(-1), k.reshape(-1), cov, _checks.SYMMETRY_TOL):
+            return cls(K, k, cov)
+        policy = object.__new__(cls)
+        for name, value in (("K", K), ("k", k), ("cov", cov)):
+            value.setflags(write=False)
+            object.__setattr__(policy, name, value)
+        return policy
+
+    @classmethod
     def open_loop(cls, mean: np.ndarray, cov: np.ndarray, horizon: int, dim_x: int) -> LinearGaussianPolicy:
         """u_t ~ N(mean_t, cov_t) independent of x; mean [du] or [T, du], cov [du, du] or [T, du, du]."""
         T = _checks.positive_int("horizon", horizon)
@@ -130,6 +144,21 @@ class ExpertPolicy:
         object.__setattr__(self, "state_cov", np.ascontiguousarray(cov))
         # whitening L_t^-1, formed once for all t (weight() is called at every step of every E-step)
         object.__setattr__(self, "_whiten", whiten)
+
+    @classmethod
+    def _of(cls, closed_loop: LinearGaussianPolicy, open_loop: LinearGaussianPolicy, state_mean: np.ndarray,
+            state_cov: np.ndarray) -> ExpertPolicy:
+        """The expert of policies and marginals the library computed (the marginals float64, C-contiguous,
+        writeable, of the right shapes, given up by the caller): only the whitening the constructor forms;
+        when it fails the constructor runs and raises its error."""
+        whiten, info = kernels.whitening_stack(state_cov)
+        if info != 0:
+            return cls(closed_loop, open_loop, state_mean, state_cov)
+        expert = object.__new__(cls)
+        for name, value in (("closed_loop", closed_loop), ("open_loop", open_loop), ("state_mean", state_mean),
+                            ("state_cov", state_cov), ("_whiten", whiten)):
+            object.__setattr__(expert, name, value)
+        return expert
 
     @property
     def horizon(self) -> int:

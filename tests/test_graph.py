@@ -149,3 +149,20 @@ def test_a_graph_whose_families_reach_past_its_horizon_is_refused():
     graph = i2c.ControlGraph.from_task(task, task.settings.control_prior, 1.0)
     with pytest.raises(ValueError, match=r"the control family has steps outside 0..25: 0..29"):
         dataclasses.replace(graph, horizon=25)
+
+
+def test_with_prior_checks_the_new_family_and_keeps_what_is_still_valid():
+    """with_prior copies the graph without rebuilding or re-checking its other families; the new control
+    family is checked against the horizon, and the step index is kept only when its steps are the same."""
+    task = i2c.tasks.make("pendulum", horizon=30)
+    graph = i2c.ControlGraph.from_task(task, task.settings.control_prior, 1.0)
+    graph.at(3)  # forms the step index
+    prior = i2c.LinearGaussianPolicy.open_loop(np.ones(1), np.eye(1), 30, 2)
+    other = graph.with_prior(prior, 2.0)
+    assert other.alpha == 2.0 and other.control.policy is prior and graph.control.policy is not prior
+    assert other.costs == graph.costs and [f.kind for f in other.factors] == [f.kind for f in graph.factors]
+    assert other.at(3) == graph.at(3)
+    with pytest.raises(ValueError, match=r"the control family has steps outside 0..30: 0..31"):
+        graph.with_prior(i2c.LinearGaussianPolicy.open_loop(np.ones(1), np.eye(1), 32, 2), 1.0)
+    shorter = graph.with_prior(i2c.LinearGaussianPolicy.open_loop(np.ones(1), np.eye(1), 20, 2), 1.0)
+    assert 1 not in shorter.at(25) and 1 in graph.at(25)

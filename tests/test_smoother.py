@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import U, X
 
-from i2c_fg.estep import estep
+from i2c_fg.estep import Linearization, estep, forward, information_smoother
+from i2c_fg.gaussian import LinearGaussian, NumericalError
 
 from conftest import to_graph  # noqa: E402
 from reference import dense_covariance, dense_precision, random_problem  # noqa: E402
@@ -129,3 +130,19 @@ def test_time_varying_rank_of_the_weights_gives_the_exact_posterior_and_likeliho
     np.testing.assert_allclose(post.cov, ref.cov, atol=EXACT)
     assert post.log_likelihood == pytest.approx(ref.log_likelihood, rel=1e-10)
     assert post.cost_rank == int((diag > 0).sum()) + 3
+
+
+def test_a_measurement_covariance_that_loses_definiteness_is_named_with_its_time_step():
+    """The information pass whitens each measurement family by chol(Omega_t + R_t); a step where that is not
+    positive definite is reported as that family's at that time step, not as a wrong posterior."""
+    graph = to_graph(random_problem(np.random.default_rng(7), 3, 2, T=12, noise=0.01))
+    fwd = forward(graph)
+    lin = Linearization(fwd.linearization)
+    i = next(i for i, f in enumerate(graph.factors) if f.is_cost and len(f.steps) > 1)
+    H, b, Omega = lin[i]
+    Omega = Omega.copy()
+    Omega[5] -= 1e3 * np.eye(Omega.shape[-1])  # Omega_5 + I / alpha indefinite
+    lin[i] = LinearGaussian(H, b, Omega)
+    with pytest.raises(NumericalError, match="cost factor covariance lost positive definiteness") as caught:
+        information_smoother(graph, lin)
+    assert caught.value.time_step == graph.factors[i].steps[5]

@@ -10,6 +10,7 @@ pass in every backend (the original research code lost it in its quadrature path
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
@@ -91,9 +92,15 @@ class CostFactor:
         """What turns the whitened innovations' log density into log p(z* | alpha): adds
         sum_t 0.5 log pdet(Theta_t) (the Jacobian of z -> E z) and removes the zero padding rows of
         lower-rank steps (each contributed log N(0; 0, 1/alpha))."""
+        log_pdet, padding = self._normalizer_terms
+        return log_pdet + 0.5 * padding * (np.log(2.0 * np.pi) - np.log(alpha))
+
+    @functools.cached_property
+    def _normalizer_terms(self) -> tuple[float, int]:
+        """(the steps' log pdet terms summed, the number of zero padding rows): the part of the log normalizer
+        that does not depend on alpha (formed once; EM asks at every iteration)."""
         E = self.measurement.E
-        padding = int(E.shape[0] * E.shape[1] - self.measurement.rank.sum())
-        return float(self.measurement.log_pdet.sum()) + 0.5 * padding * (np.log(2.0 * np.pi) - np.log(alpha))
+        return float(self.measurement.log_pdet.sum()), int(E.shape[0] * E.shape[1] - self.measurement.rank.sum())
 
     def function(self, t: int) -> Callable[[np.ndarray], np.ndarray]:
         """g(v [N, n]) = E_t h(v), the whitened measurement function of step t."""
