@@ -632,7 +632,7 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
     control = dynamics = None
     for i, family in enumerate(graph.factors):
         if family.kind == "measurement" and lin[i] is not None:
-            measured.append((family, lin[i], *_step_split(family.steps, T)))
+            measured.append((family, lin[i], *_step_split(_hashable(family.steps), T)))
         elif family.kind == "control":
             control = lin[i]
         elif family.kind == "dynamics":
@@ -648,6 +648,12 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
         else:
             noise = np.stack([family.noise(t, alpha) for t in steps])
             target = np.stack([family.target(t) for t in steps])
+        S, m, n = H.shape
+        if (b.shape, Omega.shape, target.shape, noise.shape[1:]) != ((S, m), (S, m, m), (S, m), (m, m)) or \
+                len(steps) != S or noise.shape[0] not in (1, S) or n not in (dx, dx + du):
+            raise ValueError(f"the {family.name} factor's linear form does not fit its {len(steps)} steps: H "
+                             f"{list(H.shape)}, b {list(b.shape)}, Omega {list(Omega.shape)}, target "
+                             f"{list(target.shape)}, noise {list(noise.shape)}")
         info = kernels.whitened_rows_into(*kernels.contiguous(H, target, b, Omega, noise), steps, A, r, col, A_T,
                                           r_T, col_T)
         if info != 0:
@@ -667,6 +673,11 @@ def information_smoother(graph: ControlGraph, lin: Linearization) -> Smoothed:
         raise NumericalError("the smoothed initial state is not determined (singular information)", time_step=0)
     _check_finite(("smoothed covariance", cov), ("smoothed mean", mean))
     return Smoothed(mean, cov, Gaussian._of(s, S), _policy(K, k, Spi))
+
+
+def _hashable(steps):
+    """A family's steps as the cache key of :func:`_step_split` (a range or a tuple; anything else a tuple)."""
+    return steps if isinstance(steps, (range, tuple)) else tuple(int(t) for t in steps)
 
 
 @functools.lru_cache(maxsize=64)
@@ -902,7 +913,7 @@ def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float)
     T, dx = graph.horizon, graph.dim_x
     expected = np.zeros(T + 1)
     for family in graph.costs:
-        _, stage, terminal = _step_split(family.steps, T)
+        _, stage, terminal = _step_split(_hashable(family.steps), T)
         if len(stage):
             mean, cov = smoothed.mean[stage], smoothed.cov[stage]
             if family.on_state:

@@ -83,7 +83,7 @@ class ControlGraph:
         graph per iteration)."""
         control = ControlPriorFactor(prior)
         self._check_steps(control)
-        graph = object.__new__(ControlGraph)
+        graph = object.__new__(type(self))
         graph.__dict__.update(self.__dict__)  # the fields and the cached properties (the kinds stay in place)
         if control.steps != self.control.steps:
             graph.__dict__.pop("_steps", None)

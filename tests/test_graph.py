@@ -166,3 +166,10 @@ def test_with_prior_checks_the_new_family_and_keeps_what_is_still_valid():
         graph.with_prior(i2c.LinearGaussianPolicy.open_loop(np.ones(1), np.eye(1), 32, 2), 1.0)
     shorter = graph.with_prior(i2c.LinearGaussianPolicy.open_loop(np.ones(1), np.eye(1), 20, 2), 1.0)
     assert 1 not in shorter.at(25) and 1 in graph.at(25)
+
+    @dataclasses.dataclass(frozen=True)
+    class Extended(i2c.ControlGraph):
+        pass
+
+    extended = Extended(graph.factors, graph.alpha, graph.horizon, graph.dim_x, graph.dim_u)
+    assert type(extended.with_prior(prior, 1.0)) is Extended

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
@@ -146,3 +148,15 @@ def test_a_measurement_covariance_that_loses_definiteness_is_named_with_its_time
     with pytest.raises(NumericalError, match="cost factor covariance lost positive definiteness") as caught:
         information_smoother(graph, lin)
     assert caught.value.time_step == graph.factors[i].steps[5]
+
+
+def test_a_family_whose_steps_are_a_list_gives_the_same_posterior():
+    """Families may hold their steps as any sequence (the built-in ones use a range or a tuple)."""
+    graph = to_graph(random_problem(np.random.default_rng(8), 3, 2, T=10, noise=0.01))
+    listed = dataclasses.replace(graph, factors=tuple(
+        dataclasses.replace(f, steps=list(f.steps)) if f.is_cost else f for f in graph.factors))
+    assert any(isinstance(f.steps, list) for f in listed.factors)
+    ours, theirs = estep(listed)[0], estep(graph)[0]
+    np.testing.assert_array_equal(ours.mean, theirs.mean)
+    np.testing.assert_array_equal(ours.cov, theirs.cov)
+    np.testing.assert_array_equal(ours.expected_cost, theirs.expected_cost)
