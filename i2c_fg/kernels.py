@@ -1468,6 +1468,25 @@ def _stack_features(x, u):
 
 
 @_jit
+def quadratic_costs(target, z, W):
+    """sum_t (target_t - z_a,t)^T W_t (target_t - z_a,t) for trajectories of features z [n, T, p], targets
+    [T, p] and weights W [T, p, p] (or [1, p, p], the same at every step): [n], each step's term summed as
+    :func:`_affine_rollouts` sums it."""
+    n, T, p = z.shape
+    costs = np.zeros(n)
+    for a in range(n):
+        for t in range(T):
+            w = 0 if W.shape[0] == 1 else t
+            c = 0.0
+            for i in range(p):
+                e = target[t, i] - z[a, t, i]
+                for j in range(p):
+                    c += e * W[w, i, j] * (target[t, j] - z[a, t, j])
+            costs[a] += c
+    return costs
+
+
+@_jit
 def _identity_state(x):
     return x.copy()
 

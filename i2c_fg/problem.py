@@ -264,8 +264,13 @@ class QuadraticCost:
         return _time_length((self.target, 1), (self.weight, 2))
 
     def targets(self, horizon: int) -> tuple[Array, Array]:
-        """Time-stacked z* [T, dz] and Theta [T, dz, dz]."""
-        return _stack(self.target, 1, horizon), _stack(self.weight, 2, horizon)
+        """Time-stacked z* [T, dz] and Theta [T, dz, dz] (read-only; kept for the last horizon asked: EM's
+        rollout monitor asks at every iteration)."""
+        kept = self.__dict__.get("_targets")
+        if kept is None or kept[0] != horizon:
+            kept = (horizon, _stack(self.target, 1, horizon), _stack(self.weight, 2, horizon))
+            object.__setattr__(self, "_targets", kept)
+        return kept[1], kept[2]
 
     def features(self, x: Array, u: Array) -> Array:
         """z = h(x, u) for a batch: [N, dz]."""

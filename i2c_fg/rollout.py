@@ -255,8 +255,8 @@ def summed_costs(task, x: np.ndarray, u: np.ndarray) -> np.ndarray:
     total = _stage_costs(cost, x[:, :T], u, Z, W)
     if cost.has_terminal:
         z = _features(cost.terminal_features, (x[:, T],), cost.terminal_target.shape[0], "terminal features h_T(x)")
-        e = cost.terminal_target - z
-        total = total + np.einsum("np,pq,nq->n", e, cost.terminal_weight, e)
+        total = total + kernels.quadratic_costs(*kernels.contiguous(cost.terminal_target[None], z[:, None],
+                                                                    cost.terminal_weight[None]))
     return total
 
 
@@ -264,8 +264,9 @@ def _stage_costs(cost, x: np.ndarray, u: np.ndarray, Z: np.ndarray, W: np.ndarra
     """sum_t (z*_t - h(x_t, u_t))^T Theta_t (...) for x [n, T, dx], u [n, T, du], by one call of h on all n T rows."""
     n, T, dx = x.shape
     z = _features(cost.features, (x.reshape(n * T, dx), u.reshape(n * T, -1)), Z.shape[1], "cost features h(x, u)")
-    e = Z - z.reshape(n, T, -1)
-    return np.einsum("ntp,tpq,ntq->n", e, W, e)
+    if W.strides[0] == 0:  # a constant weight, broadcast over the steps: read once
+        W = W[:1]
+    return kernels.quadratic_costs(*kernels.contiguous(Z, z.reshape(n, T, -1), W))
 
 
 def _features(h, args, width: int, name: str) -> np.ndarray:

@@ -7,7 +7,7 @@ import pytest
 
 import i2c_fg as i2c
 from i2c_fg import kernels
-from i2c_fg.rollout import AffineModel, affine_rollouts, rollout
+from i2c_fg.rollout import AffineModel, affine_rollouts, rollout, summed_costs
 
 #: Exact arithmetic paths (same operations in another order): round-off only.
 EXACT = 1e-12
@@ -184,3 +184,23 @@ def test_affine_rollouts_of_a_numpy_model_call_it_back_from_the_compiled_loop():
     calls["n"] = 10**6
     with pytest.raises(RuntimeError, match="the user's f failed"):
         affine_rollouts(task, ubar, K)
+
+
+@pytest.mark.parametrize("name", ["pendulum", "double_cartpole", "quadcopter", "linear"])
+def test_summed_costs_are_the_per_step_costs_summed(name):
+    """The rollout monitor's one-call costing (features of every step at once, the quadratic forms compiled)
+    against Task.trajectory_cost's step-by-step costs, to round-off, time-varying weights included."""
+    task = i2c.tasks.make(name)
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((4, task.horizon + 1, task.dim_x))
+    u = rng.standard_normal((4, task.horizon, task.dim_u))
+    expected = task.trajectory_cost(x, u).sum(axis=1)
+    np.testing.assert_allclose(summed_costs(task, x, u), expected, rtol=1e-13)
+    cost = task.cost
+    Z, W = cost.targets(task.horizon)
+    ramp = np.linspace(0.5, 2.0, task.horizon)[:, None, None] * W  # time-varying weights
+    varying = i2c.QuadraticCost(Z, ramp, h=cost.h, terminal_target=cost.terminal_target,
+                                terminal_weight=cost.terminal_weight, terminal_h=cost.terminal_h)
+    task = i2c.Task(task.dynamics, varying, task.x0, task.horizon, name=name, settings=task.settings,
+                    action_limits=task.action_limits, dt=task.dt)
+    np.testing.assert_allclose(summed_costs(task, x, u), task.trajectory_cost(x, u).sum(axis=1), rtol=1e-13)
