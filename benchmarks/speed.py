@@ -5,12 +5,13 @@ backend: the median
 wall time of an EM iteration (the solver's own history) with the task's dynamics and cost features as
 plain batched numpy callables (the user's case: the compiled sweep calls them back) and with the
 compiled (numba) model functions (the whole sweep compiled); the dynamics floor, T calls of the numpy
-f on the backend's points; and their ratio. Beside them, as the recorded reference, the research
+f on the backend's points; and their ratio (then, for the tasks with cost features, the time of the user's f
+and h together, T calls of each: h is called every step too). Beside them, as the recorded reference, the research
 code's figures (the authors' public code JoeMWatson/input-inference-for-control, which is not part
 of this project: measured side by side with i2c_fg on this machine class on 2026-12-14, one BLAS
 thread, 44.7 / 254 / 186 ms per cubature iteration). Then Gauss-Hermite(4) on the double cart-pole
 (16,384 points per step) with the peak resident memory of the process that runs it (the library and
-numba included), the linear E-step per time step at dx = 4, du = 2, T = 1000, the first-call compile
+numba included) and the time of its compiled f and h alone, the linear E-step per time step at dx = 4, du = 2, T = 1000, the first-call compile
 time (empty numba cache vs. loaded from it), and multi-start: the median wall time of one lock-step EM
 iteration of all B = 1, 8, 32 starts (``I2C(task, starts=B)``) on the pendulum and the double cart-pole,
 with the built-in numba models and with the numpy models, batched (the starts swept in one compiled call,
@@ -189,6 +190,7 @@ def main() -> None:
     print("| task | backend | numpy model ms / iter | dynamics floor ms | ratio | compiled model ms / iter | "
           "goal ms | research code ms / iter (recorded) |")
     print("|---|---|---|---|---|---|---|---|")
+    with_h = []
     for name in TASKS:
         numpy_f = numpy_model(name)
         comp = compiled_model(name)
@@ -201,15 +203,22 @@ def main() -> None:
             goal = f"{GOAL_MS[name]}" if backend == "cubature" and name in GOAL_MS else "-"
             print(f"| {name} | {backend} | {ms:.2f} | {floor:.2f} | {ms / floor:.2f} | {fast:.3f} | {goal} | "
                   f"{research} |", flush=True)
+            if backend == "cubature" and numpy_f[1] is not None:  # the user's h is called T times too
+                both = floor + 1e3 * dynamics_floor(task, points(task.dim_x + task.dim_u), numpy_f[1])
+                with_h.append(f"{name} {both:.2f} ms ({both / floor:.2f}x the dynamics floor)")
+    print("\nthe user's f and h alone (T calls of each on the cubature points): " + ", ".join(with_h))
     if not args.skip_gh:
         # in a child process, so that its peak resident memory (numba's allocations included) is its own
         child = subprocess.run([sys.executable, __file__, "--gh-child"], capture_output=True, text=True, check=True)
         gh, peak_kib = map(float, child.stdout.split())
         numpy_task = make_task("double_cartpole", *numpy_model("double_cartpole"))
         floor = dynamics_floor(numpy_task, 4**7, numpy_model("double_cartpole")[0], repeats=1)
+        f, h, _ = compiled_model("double_cartpole")
+        models = dynamics_floor(numpy_task, 4**7, f, repeats=3) + 2 * dynamics_floor(numpy_task, 4**7, h, repeats=3)
         print(f"\nGauss-Hermite(4), double cart-pole (16,384 points per step), compiled model: {gh:.3f} s per "
               f"iteration, peak resident memory of the process {peak_kib / 2**20:.3f} GB; "
-              f"numpy dynamics floor {floor:.2f} s (T calls of f on all points)")
+              f"numpy dynamics floor {floor:.2f} s (T calls of f on all points); the compiled f and h alone "
+              f"{models:.2f} s (T calls of f and 2T of h, at the forward and at the smoothed beliefs)")
     print(f"\nlinear E-step, dx = 4, du = 2, T = 1000: {1e6 * linear_per_step():.2f} us per time step")
     print_multistart(args.multistart_iterations)
 
