@@ -1,21 +1,21 @@
 """E-step speed: per EM iteration against the dynamics floor, Gauss-Hermite(4) memory, the linear E-step.
 
 For each task (pendulum T = 100, cart-pole T = 500, double cart-pole T = 250, quadcopter T = 100) and
-backend: the median
-wall time of an EM iteration (the solver's own history) with the task's dynamics and cost features as
-plain batched numpy callables (the user's case: the compiled sweep calls them back) and with the
-compiled (numba) model functions (the whole sweep compiled); the dynamics floor, T calls of the numpy
-f on the backend's points; and their ratio (then, for the tasks with cost features, the time of the user's f
-and h together, T calls of each: h is called every step too). Beside them, as the recorded reference, the research
-code's figures (the authors' public code JoeMWatson/input-inference-for-control, which is not part
-of this project: measured side by side with i2c_fg on this machine class on 2026-12-14, one BLAS
-thread, 44.7 / 254 / 186 ms per cubature iteration). Then Gauss-Hermite(4) on the double cart-pole
-(16,384 points per step) with the peak resident memory of the process that runs it (the library and
-numba included) and the time of its compiled f and h alone, the linear E-step per time step at dx = 4, du = 2, T = 1000, the first-call compile
-time (empty numba cache vs. loaded from it), and multi-start: the median wall time of one lock-step EM
-iteration of all B = 1, 8, 32 starts (``I2C(task, starts=B)``) on the pendulum and the double cart-pole,
-with the built-in numba models and with the numpy models, batched (the starts swept in one compiled call,
-each model function called once per step on all their points) and one by one.
+backend: the median wall time of an EM iteration (the solver's own history) with the task's dynamics and
+cost features as plain batched numpy callables (the user's case: the compiled sweep calls them back) and
+with the compiled (numba) model functions (the whole sweep compiled); the dynamics floor, T calls of the
+numpy f on the backend's points; and their ratio (then, for the tasks with cost features, the time of the
+user's f and h together, T calls of each: h is called every step too). Beside them, as the recorded
+reference, the research code's figures (the authors' public code JoeMWatson/input-inference-for-control,
+which is not part of this project: measured side by side with i2c_fg on this machine class on 2026-12-14,
+one BLAS thread, 44.7 / 254 / 186 ms per cubature iteration). Then Gauss-Hermite(4) on the double
+cart-pole (16,384 points per step) with the peak resident memory of the process that runs it (the library
+and numba included) and the time of its compiled f and h alone, the linear E-step per time step at dx = 4,
+du = 2, T = 1000, the first-call compile time (empty numba cache vs. loaded from it), and multi-start: the
+median wall time of one lock-step EM iteration of all B = 1, 8, 32 starts (``I2C(task, starts=B)``) on the
+pendulum and the double cart-pole, with the built-in numba models and with the numpy models, batched (the
+starts swept in one compiled call, each model function called once per step on all their points) and one
+by one. One BLAS thread (OPENBLAS_NUM_THREADS=1 unless set): the matrices are tiny.
 
     python benchmarks/speed.py [--iterations N] [--skip-gh] [--multistart-iterations N] [--multistart-only]
 """
@@ -23,13 +23,16 @@ each model function called once per step on all their points) and one by one.
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one BLAS thread: tiny matrices (set before numpy loads)
+
+import numpy as np  # noqa: E402
 
 import i2c_fg as i2c
 from i2c_fg import kernels

@@ -5,7 +5,8 @@ Gauss-Newton polish; i2c_fg.converge), timed, with the noise-free rollout cost o
 ``history.rollout_cost``; and ``i2c_fg.baselines.sqp`` (direct multiple shooting, exact Hessian, IPOPT) from the
 same small random initial actions (0.01 N(0, 1), seed 0). ``casadi_model`` checks the CasADi dynamics and cost
 equal to the library's at random points (1e-12) before IPOPT runs. Prints the cost ratios to the best known, the
-wall times and their ratio, and when i2c's rollout first came within 10 %, 5 %, 1 % of the best known. Both
+wall times and their ratio, i2c's rollout cost before the polish (EM and refine alone) and when i2c's
+rollout first came within 10 %, 5 %, 1 % of the best known. Both
 solvers are called once on each task before the table (numba's kernels and IPOPT's libraries loaded).
 
     python benchmarks/time_to_solution.py [pendulum cartpole double_cartpole]
@@ -42,9 +43,9 @@ def main(names: list[str]) -> None:
         for name in names:
             i2c.I2C(i2c.tasks.make(name)).fit(iterations=2, refine=1, polish=2)
             i2c.baselines.sqp(i2c.tasks.make(name, horizon=10), seed=0)
-    print("| task | i2c rollout / best | i2c fit s | IPOPT cost / best | IPOPT s | time ratio i2c / IPOPT "
-          "| i2c within 10 % | 5 % | 1 % |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| task | i2c rollout / best | before the polish | i2c fit s | IPOPT cost / best | IPOPT s | "
+          "time ratio i2c / IPOPT | i2c within 10 % | 5 % | 1 % |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         task = i2c.tasks.make(name)
         best = BEST_KNOWN[name]
@@ -59,7 +60,9 @@ def main(names: list[str]) -> None:
         ipopt = i2c.baselines.sqp(task, seed=0)
         ipopt_time = time.perf_counter() - start
         h = result.history
-        print(f"| {name} | {achieved / best:.5f} | {fit_time:.2f} | {ipopt.cost / best:.5f} | {ipopt_time:.2f} "
+        before = h.rollout_cost[h.phase != "polish"][-1]  # EM and its refine phase alone
+        print(f"| {name} | {achieved / best:.5f} | {before / best:.5f} | {fit_time:.2f} | {ipopt.cost / best:.5f} | "
+              f"{ipopt_time:.2f} "
               f"| {fit_time / ipopt_time:.2f} | {first_within(h, best, 1.10)} | {first_within(h, best, 1.05)} "
               f"| {first_within(h, best, 1.01)} |", flush=True)
 
