@@ -16,8 +16,10 @@ are written as loops: numba sends ``@`` to BLAS, whose dispatch alone costs abou
 
 Model functions passed to the compiled sweeps have the signatures :data:`STAGE_SIGNATURE`
 f(x [N, dx], u [N, du]) -> [N, dy] and :data:`STATE_SIGNATURE` h(x [N, dx]) -> [N, dy] (numba
-first-class functions, passed as :class:`CompiledFunction`: one compiled sweep serves every model, and
-it is cached on disk).
+first-class functions, held as :class:`CompiledFunction`: one compiled sweep serves every model, and
+it is cached on disk). The compiled entry points take each function's address as an int64 and rebuild
+the function value inside (:func:`_function_at`), since numba unboxes a function object through two calls
+back into Python.
 """
 
 from __future__ import annotations
@@ -85,6 +87,28 @@ def _unmanaged(typingctx, array):
         alias.parent = cgutils.get_null_value(alias.parent.type)
         return alias._getvalue()
     return array(array), codegen
+
+
+def _function_at(signature):
+    """An intrinsic making the numba first-class function of ``signature`` whose compiled (C calling
+    convention) wrapper is at an int64 address: what numba's own unboxing of a :class:`CompiledFunction`
+    argument builds, without its two calls back into Python per argument (~3.3 us each, measured). Only for
+    addresses of CompiledFunction objects the caller holds until the call returns."""
+    function_type = types.FunctionType(signature)
+
+    @intrinsic
+    def at(typingctx, address):
+        def codegen(context, builder, sig, args):
+            value = cgutils.create_struct_proxy(function_type)(context, builder)
+            value.c_addr = builder.inttoptr(args[0], cgutils.voidptr_t)
+            value.py_addr = cgutils.get_null_value(cgutils.voidptr_t)
+            value.jit_addr = cgutils.get_null_value(cgutils.voidptr_t)
+            return value._getvalue()
+        return function_type(types.int64), codegen
+    return at
+
+
+_stage_at, _state_at = _function_at(STAGE_SIGNATURE), _function_at(STATE_SIGNATURE)
 
 
 @_jit
@@ -1142,7 +1166,7 @@ def _no_state_function(x):
     return np.empty((x.shape[0], 0))
 
 
-def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
+def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
                    expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                    E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
                    roll, x_r0, K_r, k_r,
@@ -1172,6 +1196,7 @@ def _forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high,
     returns [0, 0]). A start that fails drops out of the later calls; the others go on. py_f, py_h, py_h_T:
     call the :func:`python_functions` block's Python function instead.
     """
+    f, h, h_T = _stage_at(f_at), _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
     T, dx, _ = Q.shape
     B, du = kc.shape[0], kc.shape[2]
     d = dx + du
@@ -1491,7 +1516,8 @@ def _identity_state(x):
     return x.copy()
 
 
-def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T, stage_costs, py_f,
+def _affine_rollouts(f_at, h_at, h_T_at, x0, xbar, ubar, K, k, alphas, low, high, clip, Z, W, z_T, W_T, stage_costs,
+                     py_f,
                      py_h, py_h_T):
     """Noise-free rollouts of the affine controllers u_t = ubar_t + a k_t + K_t (x_t - xbar_t), one per step
     size a in ``alphas`` (commanded actions clipped to [low, high] when ``clip``), from x0 through
@@ -1501,6 +1527,7 @@ def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z
     W [T, dz, dz] (:meth:`i2c_fg.problem.Task.trajectory_cost`); py_*: call the :func:`python_functions`
     block's Python function instead. Returns (x [n, T+1, dx], u [n, T, du], costs [n], status, time step):
     status 0 fine, 1 f, 2 h, 3 h_T returned an array of the wrong shape."""
+    f, h, h_T = _stage_at(f_at), _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
     T, du, dx = K.shape
     n = alphas.shape[0]
     xs = np.empty((n, T + 1, dx))
@@ -1557,7 +1584,7 @@ def _affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z
 @functools.cache
 def _compiled_affine_rollouts():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
-    f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
+    f = g = types.int64  # the model functions' addresses (_function_at)
     b, i = types.boolean, types.int64
     signature = types.Tuple((a3, a3, a1, i, i))(f, f, g, a1, a2, a2, a3, a2, a1, a1, a1, b, a2, a3, a1, a2, b, b, b,
                                                 b)
@@ -1574,16 +1601,17 @@ def affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z,
     f = none_stage if py_f else f
     h = none_stage if py_h else as_stage_function(_stack_features) if h is None else h
     h_T = none_state if py_h_T else as_state_function(_identity_state) if h_T is None else h_T
-    return _compiled_affine_rollouts()(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, bool(clip), Z, W, z_T,
-                                       W_T, bool(stage_costs), py_f, py_h, py_h_T)
+    return _compiled_affine_rollouts()(f._address, h._address, h_T._address, x0, xbar, ubar, K, k, alphas, low, high,
+                                       bool(clip), Z, W, z_T, W_T, bool(stage_costs), py_f, py_h, py_h_T)
 
 
-def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python):
+def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python):
     """E ||y*_t - E_t h(v)||^2 = ||y*_t - mu_t||^2 + tr S_t under v ~ N(mean_t, cov_t) for a cost family's
     steps (h(x, u) of tau = [x (dx); u], or h_T(x) when ``on_state``), streamed step by step: (costs [S],
     info) with info = 1 + the first step whose cov is not positive definite (the caller takes an
     eigen-root) or -(1 + the step) whose features are not finite or of the wrong shape (0: fine); python:
     call the :func:`python_functions` block's Python h (h_T) instead."""
+    h, h_T = _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
     S, d = mean.shape
     n = xi.shape[0]
     # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
@@ -1631,7 +1659,7 @@ def _expected_costs(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, py
 @functools.cache
 def _compiled_expected_costs():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
-    f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
+    f = g = types.int64  # the model functions' addresses (_function_at)
     b = types.boolean
     signature = types.Tuple((a1, types.int64))(f, g, b, types.int64, a3, a2, a2, a3, a2, a1, a1, b)
     return nb.njit(signature, cache=True)(_expected_costs)
@@ -1642,13 +1670,14 @@ def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m,
     ``on_state``), or with ``python`` (h None) the :func:`python_functions` block's Python one."""
     none_stage, none_state = _no_functions()
     h = (none_state if on_state else none_stage) if h is None else h
-    return _compiled_expected_costs()(none_stage if on_state else h, h if on_state else none_state, on_state,
-                                      dim_x, E, target, mean, cov, xi, w_m, w_c, bool(python))
+    stage, state = (none_stage, h) if on_state else (h, none_state)
+    return _compiled_expected_costs()(stage._address, state._address, on_state, dim_x, E, target, mean, cov, xi, w_m,
+                                      w_c, bool(python))
 
 
 def _sweep_signature():
     a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
-    f, g = types.FunctionType(STAGE_SIGNATURE), types.FunctionType(STATE_SIGNATURE)
+    f = g = types.int64  # the model functions' addresses (_function_at)
     b = types.boolean
     a4, flags = types.float64[:, :, :, ::1], types.boolean[::1]
     return (f, f, g, a2, a3, a3, a3, a2, a1, a1,
@@ -1678,9 +1707,12 @@ def is_compiled(fn) -> bool:
 
 
 class CompiledFunction(WrapperAddressProtocol):
-    """A numba function compiled for one signature, passed to the compiled sweeps by its address, which is
-    looked up once (numba looks a dispatcher's address up again on every call: ~28 us per argument, against
-    ~8 us for this protocol object; measured). The lookup is numba's own (``_get_wrapper_address``)."""
+    """A numba function compiled for one signature, its address looked up once (numba's own lookup,
+    ``_get_wrapper_address``). The compiled sweeps, expected costs and rollouts are given ``_address`` (an
+    int64, :func:`_function_at`): unboxing a function object costs ~10 us a call even through this protocol
+    (~28 us for a dispatcher), against ~0.1 us for an int (measured with an empty kernel of the sweep's
+    signature: 13.4 -> 2.0 us for its three functions and 37 other arguments). Passed to other numba functions as a
+    function value, it goes through the protocol."""
 
     def __init__(self, dispatcher, signature) -> None:
         self.dispatcher, self._signature = dispatcher, signature
@@ -1830,7 +1862,7 @@ def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
     x_r0, K_r, k_r = ((np.zeros((B, dx)), np.zeros((B, 0, du, dx)), np.zeros((B, 0, du))) if rollout is None
                       else rollout)
     return _compiled_sweep()(
-        none_stage if f is None else f, none_stage if h is None else h, none_state if h_T is None else h_T,
-        m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T,
-        alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition, roll, x_r0, K_r, k_r,
-        f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T)
+        (none_stage if f is None else f)._address, (none_stage if h is None else h)._address,
+        (none_state if h_T is None else h_T)._address, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol,
+        state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition, roll, x_r0, K_r,
+        k_r, f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T)
