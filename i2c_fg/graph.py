@@ -73,9 +73,14 @@ class ControlGraph:
 
     def _check_steps(self, family) -> None:
         steps = family.steps
-        if len(steps) and (min(steps) < 0 or max(steps) > self.horizon):
-            raise ValueError(f"the {family.kind} family has steps outside 0..{self.horizon}: "
-                             f"{min(steps)}..{max(steps)}")
+        if not len(steps):
+            return
+        if isinstance(steps, range) and steps.step > 0:  # O(1), not a pass over the steps (EM checks every prior)
+            first, last = steps[0], steps[-1]
+        else:
+            first, last = min(steps), max(steps)
+        if first < 0 or last > self.horizon:
+            raise ValueError(f"the {family.kind} family has steps outside 0..{self.horizon}: {first}..{last}")
 
     def with_prior(self, prior, alpha: float) -> ControlGraph:
         """The same task with another control prior and alpha (no other factor is rebuilt, nothing but the new
