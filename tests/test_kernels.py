@@ -13,7 +13,7 @@ from i2c_fg import kernels
 from i2c_fg.estep import _compiled_plan, _evaluate, _forward_steps, estep, forward, forward_batch
 from i2c_fg.graph import ControlGraph
 from i2c_fg.rollout import affine_rollouts, summed_costs
-from i2c_fg.tasks import pendulum
+from i2c_fg.tasks import pendulum, poles
 
 from conftest import to_graph  # noqa: E402
 from reference import random_problem  # noqa: E402
@@ -512,3 +512,17 @@ def test_a_numba_model_that_raises_for_one_start_fails_that_start_only():
     assert isinstance(failed, i2c.NumericalError) and "wrong shape (or raised inside numba)" in str(failed)
     for graph, fwd in zip(graphs, fine):
         np.testing.assert_array_equal(fwd.filtered_cov, forward(graph, i2c.Cubature()).filtered_cov)
+
+
+def test_a_model_function_of_the_wrong_signature_is_refused_before_the_compiled_call():
+    """The compiled kernels receive a model function as its address and cannot check its signature: the
+    wrappers do (a stage f(x, u) called as h(x) would read garbage)."""
+    stage = kernels.as_stage_function(poles.chain_features)
+    rng = np.random.default_rng(0)
+    mean, cov = rng.standard_normal((2, 2)), np.stack([np.eye(2)] * 2)
+    xi, w_m, w_c = (np.ascontiguousarray(a) for a in i2c.Cubature().rule(2))
+    E, target = np.ones((2, 1, 3)), np.zeros((2, 1))
+    with pytest.raises(TypeError, match=r"expected a compiled h\(x\)"):
+        kernels.expected_costs(stage, True, 2, E, target, mean, cov, xi, w_m, w_c)
+    with pytest.raises(TypeError, match=r"expected a compiled f\(x, u\)"):
+        kernels.expected_costs(poles.chain_features, False, 1, E, target, mean, cov, xi, w_m, w_c)
