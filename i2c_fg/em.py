@@ -527,7 +527,7 @@ class _Run:
         self.records.append((alpha, posterior.total_cost, posterior.log_likelihood, elapsed, beta, kl, achieved))
         self.phases.append(phase)
         kept = graph.without_terminal_distribution() if self.covariance else graph
-        # the history is formed when a result is handed out (result_of): forming it here made an iteration O(i)
+        # the history is formed when a result is handed out (result, best): forming it here made an iteration O(i)
         self._latest = (I2CResult(posterior.policy(), posterior, None, new_alpha, new_prior, kept, fwd.linearization),
                         len(self.records))
         if self._best is None or not posterior.log_likelihood <= self._best[0].posterior.log_likelihood:

@@ -111,18 +111,12 @@ def _function_at(signature):
 _stage_at, _state_at = _function_at(STAGE_SIGNATURE), _function_at(STATE_SIGNATURE)
 
 
-def _stage_address(fn) -> int:
-    """The address of a CompiledFunction of :data:`STAGE_SIGNATURE` (a call through another signature would
-    read garbage: the compiled code cannot check it)."""
-    if not (isinstance(fn, CompiledFunction) and fn._signature is STAGE_SIGNATURE):
-        raise TypeError(f"expected a compiled f(x, u) (as_stage_function), got {fn!r}")
-    return fn._address
-
-
-def _state_address(fn) -> int:
-    """The address of a CompiledFunction of :data:`STATE_SIGNATURE` (see :func:`_stage_address`)."""
-    if not (isinstance(fn, CompiledFunction) and fn._signature is STATE_SIGNATURE):
-        raise TypeError(f"expected a compiled h(x) (as_state_function), got {fn!r}")
+def _address(fn, signature) -> int:
+    """The address of a CompiledFunction of ``signature`` (STAGE_SIGNATURE or STATE_SIGNATURE), checked here:
+    a call through another signature would read garbage, and the compiled code cannot check it."""
+    if not (isinstance(fn, CompiledFunction) and fn._signature is signature):
+        what = "f(x, u) (as_stage_function)" if signature is STAGE_SIGNATURE else "h(x) (as_state_function)"
+        raise TypeError(f"expected a compiled {what}, got {fn!r}")
     return fn._address
 
 
@@ -1616,9 +1610,9 @@ def affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z,
     f = none_stage if py_f else f
     h = none_stage if py_h else as_stage_function(_stack_features) if h is None else h
     h_T = none_state if py_h_T else as_state_function(_identity_state) if h_T is None else h_T
-    return _compiled_affine_rollouts()(_stage_address(f), _stage_address(h), _state_address(h_T), x0, xbar, ubar, K, k,
-                                       alphas, low, high, bool(clip), Z, W, z_T, W_T, bool(stage_costs), py_f, py_h,
-                                       py_h_T)
+    return _compiled_affine_rollouts()(_address(f, STAGE_SIGNATURE), _address(h, STAGE_SIGNATURE),
+                                       _address(h_T, STATE_SIGNATURE), x0, xbar, ubar, K, k, alphas, low, high,
+                                       bool(clip), Z, W, z_T, W_T, bool(stage_costs), py_f, py_h, py_h_T)
 
 
 def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python):
@@ -1687,8 +1681,8 @@ def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m,
     none_stage, none_state = _no_functions()
     h = (none_state if on_state else none_stage) if h is None else h
     stage, state = (none_stage, h) if on_state else (h, none_state)
-    return _compiled_expected_costs()(_stage_address(stage), _state_address(state), on_state, dim_x, E, target, mean,
-                                      cov, xi, w_m, w_c, bool(python))
+    return _compiled_expected_costs()(_address(stage, STAGE_SIGNATURE), _address(state, STATE_SIGNATURE), on_state,
+                                      dim_x, E, target, mean, cov, xi, w_m, w_c, bool(python))
 
 
 def _sweep_signature():
@@ -1878,7 +1872,8 @@ def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
     x_r0, K_r, k_r = ((np.zeros((B, dx)), np.zeros((B, 0, du, dx)), np.zeros((B, 0, du))) if rollout is None
                       else rollout)
     return _compiled_sweep()(
-        _stage_address(none_stage if f is None else f), _stage_address(none_stage if h is None else h),
-        _state_address(none_state if h_T is None else h_T), m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol,
-        state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition, roll, x_r0, K_r,
-        k_r, f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T)
+        _address(none_stage if f is None else f, STAGE_SIGNATURE),
+        _address(none_stage if h is None else h, STAGE_SIGNATURE),
+        _address(none_state if h_T is None else h_T, STATE_SIGNATURE), m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
+        mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition, roll,
+        x_r0, K_r, k_r, f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T)
