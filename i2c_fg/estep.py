@@ -237,14 +237,14 @@ class _ControlArrays(NamedTuple):
 def _control_arrays(family) -> _ControlArrays | None:
     """The control family's stacked arrays, or None for a prior the kernels do not know (formed in Python)."""
     if family.affine is not None:
-        K, k, S = kernels.contiguous(*family.affine)
+        K, k, S = kernels.readable(*family.affine)
         T, du, dx = K.shape
         return _ControlArrays(False, K, k, S, k, S, np.zeros((T, dx)), np.zeros((T, dx, dx)))
     policy = family.policy
     if isinstance(policy, ExpertPolicy):
         cl, ol = policy.closed_loop, policy.open_loop
-        return _ControlArrays(True, *kernels.contiguous(cl.K, cl.k, cl.cov, ol.k, ol.cov, policy.state_mean,
-                                                 policy._whiten))
+        return _ControlArrays(True, *kernels.readable(cl.K, cl.k, cl.cov, ol.k, ol.cov, policy.state_mean,
+                                                      policy._whiten))
     return None
 
 
@@ -463,7 +463,7 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
         rule_x = (np.zeros((1, graph.dim_x)), np.ones(1), np.ones(1))
     models = (python["dynamics"], python["stage"], python["terminal"])
     return _Plan(index["control"], index["stage"], index["dynamics"], index["terminal"], funcs["dynamics"],
-                 funcs["stage"], funcs["terminal"], kernels.contiguous(*rule_tau), kernels.contiguous(*rule_x),
+                 funcs["stage"], funcs["terminal"], kernels.readable(*rule_tau), kernels.readable(*rule_x),
                  models if any(m is not None for m in models) else None)
 
 
@@ -487,22 +487,22 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     B = len(graphs)
     dyn = graph.factors[plan.dynamics]
-    Q = kernels.contiguous(dyn.noise_cov)[0]
+    Q = kernels.readable(dyn.noise_cov)[0]
     if dyn.affine is not None:
-        F, c, _ = kernels.contiguous(*dyn.affine)
+        F, c, _ = kernels.readable(*dyn.affine)
         low = high = np.zeros(du)
     else:
         F, c = np.zeros((T, dx, dx + du)), np.zeros((T, dx))
         low, high = ((np.full(du, -np.inf), np.full(du, np.inf)) if dyn.limits is None
-                     else kernels.contiguous(*dyn.limits))
+                     else kernels.readable(*dyn.limits))
     stage = None if plan.stage is None else graph.factors[plan.stage]
     terminal = None if plan.terminal is None else graph.factors[plan.terminal]
-    E = np.zeros((T, 0, dx + du)) if stage is None else kernels.contiguous(stage.measurement.E)[0]
-    y_star = np.zeros((T, 0)) if stage is None else kernels.contiguous(stage.measurement.target)[0]
-    E_T = np.zeros((0, dx)) if terminal is None else kernels.contiguous(terminal.measurement.E[0])[0]
-    y_T = np.zeros(0) if terminal is None else kernels.contiguous(terminal.measurement.target[0])[0]
+    E = np.zeros((T, 0, dx + du)) if stage is None else kernels.readable(stage.measurement.E)[0]
+    y_star = np.zeros((T, 0)) if stage is None else kernels.readable(stage.measurement.target)[0]
+    E_T = np.zeros((0, dx)) if terminal is None else kernels.readable(terminal.measurement.E[0])[0]
+    y_T = np.zeros(0) if terminal is None else kernels.readable(terminal.measurement.target[0])[0]
     alphas = np.array([float(g.alpha) for g in graphs])
-    starts = [kernels.contiguous(g.initial.target(0), g.initial.noise(0, g.alpha)) for g in graphs]
+    starts = [kernels.readable(g.initial.target(0), g.initial.noise(0, g.alpha)) for g in graphs]
     controls = [_control_arrays(g.factors[plan.control]) for g in graphs]
     stacked = [_stack(column) for column in zip(*(a[1:] for a in controls))]
     arguments = (_stack([m for m, _ in starts]), _stack([P for _, P in starts]), Q, F, c, low, high,
@@ -510,7 +510,7 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
                  *plan.rule_x, bool(condition))
     rolled = None
     if rollouts[0] is not None:
-        rolled = [kernels.contiguous(*rollout) for rollout in rollouts]
+        rolled = [kernels.readable(*rollout) for rollout in rollouts]
         for rollout in rolled:
             if (rollout[0].shape, rollout[1].shape, rollout[2].shape) != ((dx,), (T, du, dx), (T, du)):
                 raise ValueError(f"rollout must be (x0 [{dx}], K [{T}, {du}, {dx}], k [{T}, {du}]), got shapes "
@@ -937,7 +937,7 @@ def _expected_cost(family, steps, mean: np.ndarray, cov: np.ndarray, backend) ->
     if rule is not None and family.compiled is not None:
         m = family.measurement
         out, info = kernels.expected_costs(family.compiled, family.on_state, family.dim_x,
-                                           *kernels.contiguous(m.E, m.target, mean, cov, *rule))
+                                           *kernels.readable(m.E, m.target, mean, cov, *rule))
         if info < 0:
             raise NumericalError(f"{family.name} factor: function returned non-finite values at the smoothed "
                                  f"belief", time_step=int(steps[-info - 1]))

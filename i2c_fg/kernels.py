@@ -50,6 +50,13 @@ RANK_TOL = 1e-10
 
 _jit = nb.njit(cache=True, nogil=True)
 
+
+def _inputs(dtype=types.float64):
+    """The read-only C-contiguous array types of 1 - 4 dimensions: the explicit signatures' inputs, which take
+    writeable arrays too (:func:`readable`)."""
+    return tuple(types.Array(dtype, n, "C", readonly=True) for n in (1, 2, 3, 4))
+
+
 #: At or above this many points, a step's products over the points go to BLAS (numba's np.dot) instead of
 #: loops: a loop over a point's few entries runs at a fraction of BLAS's flop rate (measured at 16,384
 #: points, d = 7: the moments 1.7 -> 0.9 ms, the points 0.48 -> 0.27 ms), while a BLAS call's dispatch
@@ -67,6 +74,14 @@ def contiguous(*arrays):
     return tuple(out)
 
 
+def readable(*arrays):
+    """float64 and C-contiguous, read-only ones kept as they are (no copy): the inputs of the kernels whose
+    signatures take read-only arrays (:func:`run_forward_sweep`, :func:`expected_costs`,
+    :func:`affine_rollouts`, :func:`quadratic_costs`), which accept writeable ones too. The library freezes
+    its policies', factors' and rules' arrays; :func:`contiguous` copies those on every call."""
+    return tuple(np.ascontiguousarray(a, dtype=np.float64) for a in arrays)
+
+
 # --- dense building blocks ------------------------------------------------------------------------
 #
 # numba sends ``@`` to BLAS, whose dispatch costs about a microsecond a call; at these sizes a loop is
@@ -77,7 +92,9 @@ def _unmanaged(typingctx, array):
     """The same array without its memory manager (meminfo and parent null): it and its views are not
     reference counted and do not keep the memory alive, so only take it of a function's argument (which
     the caller holds until the call returns) and never let it out of that call: numba frees a local array
-    at its last use, which may be the call that makes the alias."""
+    at its last use, which may be the call that makes the alias. The alias is typed writeable, so that a
+    read-only input reaches the kernels as the one array type they are compiled for (they never write
+    their inputs)."""
     def codegen(context, builder, signature, args):
         source = context.make_array(signature.args[0])(context, builder, args[0])
         alias = context.make_array(signature.return_type)(context, builder)
@@ -86,7 +103,7 @@ def _unmanaged(typingctx, array):
         alias.meminfo = cgutils.get_null_value(alias.meminfo.type)
         alias.parent = cgutils.get_null_value(alias.parent.type)
         return alias._getvalue()
-    return array(array), codegen
+    return array.copy(readonly=False)(array), codegen
 
 
 def _function_at(signature):
@@ -1206,6 +1223,9 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
     call the :func:`python_functions` block's Python function instead.
     """
     f, h, h_T = _stage_at(f_at), _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
+    # the terminal step's read-only inputs as (writeable-typed) aliases: the kernels' one array type
+    u = _unmanaged
+    E_T, y_T, xi_x, w_m_x, w_c_x = u(E_T), u(y_T), u(xi_x), u(w_m_x), u(w_c_x)
     T, dx, _ = Q.shape
     B, du = kc.shape[0], kc.shape[2]
     d = dx + du
@@ -1592,11 +1612,11 @@ def _affine_rollouts(f_at, h_at, h_T_at, x0, xbar, ubar, K, k, alphas, low, high
 
 @functools.cache
 def _compiled_affine_rollouts():
-    a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
+    a1, a2, a3, _ = _inputs()
     f = g = types.int64  # the model functions' addresses (_function_at)
     b, i = types.boolean, types.int64
-    signature = types.Tuple((a3, a3, a1, i, i))(f, f, g, a1, a2, a2, a3, a2, a1, a1, a1, b, a2, a3, a1, a2, b, b, b,
-                                                b)
+    out = types.Tuple((types.float64[:, :, ::1], types.float64[:, :, ::1], types.float64[::1], i, i))
+    signature = out(f, f, g, a1, a2, a2, a3, a2, a1, a1, a1, b, a2, a3, a1, a2, b, b, b, b)
     return nb.njit(signature, cache=True)(_affine_rollouts)
 
 
@@ -1626,6 +1646,7 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
     n = xi.shape[0]
     # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
     E, target, mean, cov = _unmanaged(E), _unmanaged(target), _unmanaged(mean), _unmanaged(cov)
+    xi, w_m, w_c = _unmanaged(xi), _unmanaged(w_m), _unmanaged(w_c)
     out = np.empty(S)
     L, X = np.zeros((d, d)), np.empty((n, d))
     Xx, U = np.empty((n, dx)), np.empty((n, d - dx))
@@ -1668,10 +1689,10 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
 
 @functools.cache
 def _compiled_expected_costs():
-    a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
+    a1, a2, a3, _ = _inputs()
     f = g = types.int64  # the model functions' addresses (_function_at)
     b = types.boolean
-    signature = types.Tuple((a1, types.int64))(f, g, b, types.int64, a3, a2, a2, a3, a2, a1, a1, b)
+    signature = types.Tuple((types.float64[::1], types.int64))(f, g, b, types.int64, a3, a2, a2, a3, a2, a1, a1, b)
     return nb.njit(signature, cache=True)(_expected_costs)
 
 
@@ -1686,10 +1707,10 @@ def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m,
 
 
 def _sweep_signature():
-    a1, a2, a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
+    a1, a2, a3, a4 = _inputs()
+    flags = _inputs(types.boolean)[0]
     f = g = types.int64  # the model functions' addresses (_function_at)
     b = types.boolean
-    a4, flags = types.float64[:, :, :, ::1], types.boolean[::1]
     return (f, f, g, a2, a3, a3, a3, a2, a1, a1,
             flags, a4, a3, a4, a3, a4, a3, a4,
             a3, a2, a2, a1, a1, a2, a1, a1, a2, a1, a1, b,

@@ -217,8 +217,8 @@ def affine_rollouts(task, ubar: np.ndarray, K: np.ndarray, k: np.ndarray | None 
         Z, W = cost.targets(T)
         z_T, W_T = ((cost.terminal_target, cost.terminal_weight) if cost.has_terminal
                     else (np.zeros(0), np.zeros((0, 0))))
-        arrays = (*kernels.contiguous(task.x0.mean, xbar, ubar, K, k, alphas, low, high), bool(clip),
-                  *kernels.contiguous(Z, W, z_T, W_T))
+        arrays = (*kernels.readable(task.x0.mean, xbar, ubar, K, k, alphas, low, high), bool(clip),
+                  *kernels.readable(Z, W, z_T, W_T))
         f, h, h_T = task.dynamics.f, cost.h, cost.terminal_h
         python = [None if g is None or kernels.is_compiled(g) else (g, width)
                   for g, width in ((f, dx), (h, cost.dim_z), (h_T, z_T.shape[0]))]
