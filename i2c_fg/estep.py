@@ -117,7 +117,7 @@ class Posterior(NamedTuple):
     @property
     def total_cost(self) -> float:
         """Expected cost of the whole trajectory under the posterior."""
-        return float(np.sum(self.expected_cost))
+        return float(self.expected_cost.sum())
 
     def policy(self) -> LinearGaussianPolicy:
         """The posterior controller p(u_t | x_t): K_t = Sigma_ux Sigma_xx^-1, k_t, Sigma_pi,t (the default
@@ -421,6 +421,11 @@ class _Plan(NamedTuple):
     python: tuple | None = None  # (f, h, h_T) as (function, output width) or None: Python models called back
 
 
+def _is_steps(steps, these: range) -> bool:
+    """A family's steps are exactly ``these`` (O(1) for a range: EM asks every iteration)."""
+    return steps == these if isinstance(steps, range) else tuple(steps) == tuple(these)
+
+
 def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
     """A plan for the compiled sweep, or None when a family is neither affine nor compiled, when the
     graph has families beyond initial, control, dynamics and one stage and one terminal cost, or when the
@@ -430,8 +435,9 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
         if f.kind in ("control", "dynamics"):
             index[f.kind] = i
         elif f.kind == "measurement":
-            where = "terminal" if tuple(f.steps) == (graph.horizon,) and f.on_state else "stage"
-            if where == "stage" and (f.on_state or tuple(f.steps) != tuple(range(graph.horizon))):
+            where = "terminal" if _is_steps(f.steps, range(graph.horizon, graph.horizon + 1)) and f.on_state \
+                else "stage"
+            if where == "stage" and (f.on_state or not _is_steps(f.steps, range(graph.horizon))):
                 return None
             if index[where] is not None or not f.is_cost:
                 return None
@@ -915,7 +921,8 @@ def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float)
     for family in graph.costs:
         _, stage, terminal = _step_split(_hashable(family.steps), T)
         if len(stage):
-            mean, cov = smoothed.mean[stage], smoothed.cov[stage]
+            every = _is_steps(family.steps, range(T))  # the marginals as they are (no copy)
+            mean, cov = (smoothed.mean, smoothed.cov) if every else (smoothed.mean[stage], smoothed.cov[stage])
             if family.on_state:
                 mean, cov = mean[:, :dx], cov[:, :dx, :dx]
             expected[stage] += _expected_cost(family, stage, mean, cov, backend)

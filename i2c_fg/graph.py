@@ -152,7 +152,7 @@ class ControlGraph:
         """The cost families (stage and terminal)."""
         return tuple(f for f in self.factors if f.is_cost)
 
-    @property
+    @functools.cached_property
     def cost_rank(self) -> int:
         """Cost dimensions over the whole horizon (sum of rank Theta_t, terminal included)."""
         return sum(f.rank for f in self.costs)

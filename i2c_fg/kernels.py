@@ -1331,8 +1331,9 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
     """The time loop of :func:`_forward_sweep` (its arrays in four tuples), on unmanaged aliases of them
     (:func:`_unmanaged`), so that the views and the kernels' arguments cost no reference counts (numba's are
     atomic, ~5 ns each way: measured at ~108 per step, a third of the pendulum's sweep). The aliases are
-    taken here, of arguments: the caller's tuples hold the managed arrays until this call returns. The model
-    functions get the managed buffers, so that what a Python function is handed is an ordinary array."""
+    taken here, of arguments: the caller's tuples hold the managed arrays until this call returns. A Python
+    model function gets the managed buffers, so that what it is handed is an ordinary array (a compiled one
+    gets the aliases: it returns before the buffers could go)."""
     u = _unmanaged
     (Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, xi, w_m, w_c, K_r,
      k_r) = inputs
@@ -1384,7 +1385,7 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
                 first[b] = rows
                 rows += n
         if stage_points and rows > 0:
-            Z = _stage(h, py_h, 1, t, Xs_m[:rows], Us_m[:rows])
+            Z = _stage(h, py_h, 1, t, Xs_m[:rows] if py_h else Xs_all[:rows], Us_m[:rows] if py_h else Us_all[:rows])
             if not _shape_ok(Z, rows, E.shape[2]):
                 _fail_all(status, step, 8, t)
         rows = 0
@@ -1441,7 +1442,7 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
         for i in range(rows):
             for j in range(du):
                 Ud[i, j] = min(max(Ud[i, j], low[j]), high[j])
-        Y = _stage(f, py_f, 0, t, Xd_m[:rows], Ud_m[:rows])
+        Y = _stage(f, py_f, 0, t, Xd_m[:rows] if py_f else Xd, Ud_m[:rows] if py_f else Ud)
         if not _shape_ok(Y, rows, dx):
             _fail_all(status, step, 9, t)
         for b in range(B):  # the dynamics' moments and the prediction
