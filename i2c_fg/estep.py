@@ -33,6 +33,10 @@ which gives the posterior controller p(u_t | x_t): K_t = -R_uu^-1 R_ux, k_t = R_
 Sigma_pi,t = R_uu^-1 R_uu^-T, the conditional of x_{t+1} given tau_t, and the message (R_xx, d_x) to x_t.
 Combined with x_0's prior it gives the smoothed x_0; the marginals then follow forward, each a sum of
 PSD terms: Sigma_tau = [[S, S K^T], [K S, K S K^T + Sigma_pi]], S_{t+1} = G Sigma_tau G^T + Sigma_w.
+Where the forward sweep runs compiled with a dynamics function and cost functions (the standard graph of
+a nonlinear task), this backward pass and the expected costs follow in the same compiled call, the same
+kernels on the same arrays (bit for bit :func:`information_smoother`'s; anything they cannot finish is
+left to it, which says why).
 
 ``smoother="rts"`` is the paper's covariance-form RTS sweep on tau (J_t = C_C,t F^T P_{t+1}^-1,
 mean_t = mu_C,t + J_t (s_{t+1} - m_{t+1}), cov_t = C_C,t + J_t (S_{t+1} - P_{t+1}) J_t^T); it loses
@@ -134,7 +138,9 @@ class Forward(NamedTuple):
     cross: Cov(x_{t+1}, tau_t) [T, dx, d];
     terminal_mean/terminal_cov: x_T after the measurements at T; log_likelihood; linearization;
     rollout: (states [T+1, dx], commanded actions [T, du]) of the noise-free rollout that rode along the
-    compiled sweep's calls of f (:func:`forward`'s ``rollout``), None when none did.
+    compiled sweep's calls of f (:func:`forward`'s ``rollout``), None when none did; smoothed: internal, the
+    backward pass that followed in the same compiled call when the E-step asked for it (see
+    :func:`_posterior_of_sweep`), else None.
     """
 
     prior_mean: np.ndarray
@@ -149,6 +155,7 @@ class Forward(NamedTuple):
     log_likelihood: float
     linearization: Linearization
     rollout: tuple | None = None
+    smoothed: tuple | None = None
 
 
 # --- the typed steps (compiled: i2c_fg.kernels; the sweeps below call them) -----------------------
@@ -200,10 +207,15 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True, rollout=N
     Overflow is not warned about but detected: a non-finite or indefinite covariance raises
     NumericalError at its time step.
     """
+    return _forward(graph, backend, condition, rollout)
+
+
+def _forward(graph: ControlGraph, backend, condition: bool, rollout, smooth: bool = False) -> Forward:
+    """:func:`forward`; ``smooth``: a compiled sweep runs the backward pass too (``Forward.smoothed``)."""
     with np.errstate(over="ignore", invalid="ignore"):
         plan = _compiled_plan(graph, backend)
         if plan is not None:
-            return _compiled_forward(graph, plan, condition, backend, rollout)
+            return _compiled_forward(graph, plan, condition, backend, rollout, smooth)
         return _evaluate(_forward_steps(graph, backend, condition))
 
 
@@ -473,22 +485,24 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
                  models if any(m is not None for m in models) else None)
 
 
-def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend, rollout=None) -> Forward:
+def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend, rollout=None,
+                      smooth: bool = False) -> Forward:
     """One graph's compiled sweep (:func:`_compiled_forwards` of one): its Forward, or what it raised."""
-    out = _compiled_forwards([graph], plan, condition, backend, [rollout])[0]
+    out = _compiled_forwards([graph], plan, condition, backend, [rollout], smooth)[0]
     if isinstance(out, Exception):
         raise out
     return out
 
 
-def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) -> list:
+def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts, smooth: bool = False) -> list:
     """The compiled sweeps of graphs of one task that differ only in x_0's prior, the control prior and alpha,
     side by side (one call of each model function per step on every graph's points, a numpy model's
     included: :func:`i2c_fg.kernels.run_forward_sweep`): for each graph its Forward or the exception its
     sweep raised. rollouts: for each graph None or (x0, K, k) of a controller whose rollout rides along
     (:func:`forward`; all None or none). When a stacked call of a model function raises (or a numba one
     returns the wrong shape, its way of raising), each graph is swept on its own, so that a failure is its
-    own graph's."""
+    own graph's. ``smooth``: each graph's backward pass follows in the same call where the kernel can run it
+    (``Forward.smoothed``; :func:`i2c_fg.kernels.run_forward_sweep`)."""
     graph = graphs[0]
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     B = len(graphs)
@@ -522,37 +536,45 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts) 
                 raise ValueError(f"rollout must be (x0 [{dx}], K [{T}, {du}, {dx}], k [{T}, {du}]), got shapes "
                                  f"{[list(a.shape) for a in rollout]}")
         rolled = tuple(_stack(column) for column in zip(*rolled))
+    whitened = [g.initial.whitened for g in graphs]
+    smooth = (_stack([W for W, _ in whitened]), _stack([w for _, w in whitened])) if smooth and condition and \
+        all(w is not None for w in whitened) else None
     names = ("dynamics", "cost", "terminal cost")
     if plan.python is None:
-        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, rollout=rolled)
+        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, rollout=rolled, smooth=smooth)
     else:
         python = tuple(m is not None for m in plan.python)
         try:
             with kernels.python_functions(*plan.python):
-                out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, python=python, rollout=rolled)
+                out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, python=python, rollout=rolled,
+                                                smooth=smooth)
         except kernels.ShapeError as error:
             if B > 1:
-                return [_attempt_forward(g, plan, condition, backend, r) for g, r in zip(graphs, rollouts)]
+                return [_attempt_forward(g, plan, condition, backend, r, smooth) for g, r in zip(graphs, rollouts)]
             raise NumericalError(f"{names[error.slot]} factor: function returned shape {list(error.shape)} for "
                                  f"{error.expected[0]} points, expected {list(error.expected)}",
                                  time_step=error.t) from None
         except Exception:
             if B > 1:
-                return [_attempt_forward(g, plan, condition, backend, r) for g, r in zip(graphs, rollouts)]
+                return [_attempt_forward(g, plan, condition, backend, r, smooth) for g, r in zip(graphs, rollouts)]
             raise
-    messages, rec, (x_r, u_r), log_lik, status, step = out
+    messages, rec, (x_r, u_r), log_lik, status, step, backward = out
+    *smoothed, expected, ran, costed = backward
     results: list = []
     for b, g in enumerate(graphs):
         if B > 1 and status[b] in (8, 9):  # a model function raised (numba) or returned a wrong shape for the
-            results.append(_attempt_forward(g, plan, condition, backend, rollouts[b]))  # stack: each on its own
+            results.append(_attempt_forward(g, plan, condition, backend, rollouts[b], smooth))  # each on its own
         elif status[b] == 5:  # a belief the compiled sweep cannot factor (a singular one):
             results.append(_attempt(lambda g=g: _evaluate(_forward_steps(g, backend, condition))))  # eigen-roots
         elif status[b] != 0:
             results.append(_sweep_failure(status[b], step[b], T))
         else:
-            results.append(_attempt(lambda b=b, g=g: _forward_of(
+            done = tuple(g.factors[i] for i, c in ((plan.stage, costed[b, 0]), (plan.terminal, costed[b, 1]))
+                         if i is not None and c)  # the cost families whose expected costs are in
+            results.append(_attempt(lambda b=b, g=g, done=done: _forward_of(
                 g, plan, condition, [a[b] for a in messages], [a[b] for a in rec],
-                (x_r[b], u_r[b]) if x_r.shape[1] else None, log_lik[b])))  # affine dynamics: no rollout rode
+                (x_r[b], u_r[b]) if x_r.shape[1] else None, log_lik[b],  # affine dynamics: no rollout rode
+                (*(a[b] for a in smoothed), expected[b], done) if ran[b] else None)))
     return results
 
 
@@ -562,8 +584,8 @@ def _stack(arrays) -> np.ndarray:
     return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
 
 
-def _attempt_forward(graph, plan, condition, backend, rollout):
-    return _attempt(lambda: _compiled_forward(graph, plan, condition, backend, rollout))
+def _attempt_forward(graph, plan, condition, backend, rollout, smooth=False):
+    return _attempt(lambda: _compiled_forward(graph, plan, condition, backend, rollout, smooth))
 
 
 def _attempt(compute):
@@ -573,7 +595,7 @@ def _attempt(compute):
         return error
 
 
-def _forward_of(graph, plan, condition, messages, rec, rollout, log_lik) -> Forward:
+def _forward_of(graph, plan, condition, messages, rec, rollout, log_lik, smoothed=None) -> Forward:
     """One graph's Forward from its rows of the compiled sweeps' results."""
     prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C = messages
     lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O = rec
@@ -598,7 +620,7 @@ def _forward_of(graph, plan, condition, messages, rec, rollout, log_lik) -> Forw
     else:
         log_lik = float("nan")
     return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C,
-                   float(log_lik), lin, rollout)
+                   float(log_lik), lin, rollout, smoothed)
 
 
 _SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
@@ -783,11 +805,13 @@ def estep(graph: ControlGraph, backend=None, smoother: str = "information",
     """
     if smoother not in SMOOTHERS:
         raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
-    return _backward(graph, backend, smoother, forward(graph, backend, rollout=rollout))
+    return _backward(graph, backend, smoother, _forward(graph, backend, True, rollout, smoother == "information"))
 
 
 def _backward(graph: ControlGraph, backend, smoother: str, fwd: Forward) -> tuple[Posterior, Forward]:
     """The E-step after its forward sweep: the backward pass and the posterior's expected costs."""
+    if smoother == "information" and fwd.smoothed is not None:
+        return _posterior_of_sweep(graph, backend, fwd), fwd
     if smoother == "information":
         smoothed = information_smoother(graph, fwd.linearization)
     elif smoother == "gtsam":
@@ -807,7 +831,7 @@ def estep_batch(graphs, backend=None, smoother: str = "information", rollouts=No
     if smoother not in SMOOTHERS:
         raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
     out = []
-    for graph, fwd in zip(graphs, forward_batch(graphs, backend, rollouts)):
+    for graph, fwd in zip(graphs, _forward_batch(graphs, backend, rollouts, smoother == "information")):
         if isinstance(fwd, Exception):
             out.append(fwd)
             continue
@@ -826,6 +850,12 @@ def forward_batch(graphs, backend=None, rollouts=None) -> list:
     others stepped in Python. For each graph its Forward, or the exception its sweep raised (the others go
     on). When a stacked call raises, or returns no array of the stacked rows, each sweep's call is made on
     its own, so that a failure is its own sweep's."""
+    return _forward_batch(graphs, backend, rollouts)
+
+
+def _forward_batch(graphs, backend, rollouts, smooth: bool = False) -> list:
+    """:func:`forward_batch`; ``smooth``: the compiled sweeps run the backward passes too
+    (``Forward.smoothed``)."""
     out: list = [None] * len(graphs)
     rollouts = [None] * len(graphs) if rollouts is None else list(rollouts)
     sweeps, requests = {}, {}
@@ -858,9 +888,9 @@ def forward_batch(graphs, backend=None, rollouts=None) -> list:
         for plan, members in groups.values():
             try:
                 swept = _compiled_forwards([graphs[j] for j in members], plan, True, backend,
-                                           [rollouts[j] for j in members])
+                                           [rollouts[j] for j in members], smooth)
             except Exception:  # one member's (a rollout of the wrong shape): each on its own
-                swept = [_attempt_forward(graphs[j], plan, True, backend, rollouts[j]) for j in members]
+                swept = [_attempt_forward(graphs[j], plan, True, backend, rollouts[j], smooth) for j in members]
             for j, answer in zip(members, swept):
                 out[j] = answer
         while requests:
@@ -915,10 +945,24 @@ def prior_marginals(graph: ControlGraph, backend=None) -> Posterior:
                       float("nan"))
 
 
-def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float) -> Posterior:
+def _posterior_of_sweep(graph: ControlGraph, backend, fwd: Forward) -> Posterior:
+    """The posterior from the backward pass that followed the compiled sweep (``Forward.smoothed``: the
+    marginals, x_T's, the posterior controller's arrays, the expected costs and the cost families they
+    include): what :func:`information_smoother` and :func:`_posterior` give, from the same kernels."""
+    mean, cov, s, S, K, k, Spi, expected, done = fwd.smoothed
+    return _posterior(graph, backend, Smoothed(mean, cov, Gaussian._of(s, S), _policy(K, k, Spi)),
+                      fwd.log_likelihood, expected, done)
+
+
+def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float, expected=None,
+               done=()) -> Posterior:
+    """The Posterior of a backward pass, the expected costs of the cost families summed in (``expected``
+    [T + 1]: those of the families in ``done``, already computed)."""
     T, dx = graph.horizon, graph.dim_x
-    expected = np.zeros(T + 1)
+    expected = np.zeros(T + 1) if expected is None else expected
     for family in graph.costs:
+        if any(family is f for f in done):
+            continue
         _, stage, terminal = _step_split(_hashable(family.steps), T)
         if len(stage):
             every = _is_steps(family.steps, range(T))  # the marginals as they are (no copy)

@@ -848,26 +848,38 @@ def whitened_rows_into(H, target, b, cov, noise, steps, A, r, col, A_T, r_T, col
 
 @_jit
 def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
-    """The backward elimination and forward marginals of :func:`i2c_fg.estep.information_smoother`.
+    """The backward elimination and forward marginals of :func:`i2c_fg.estep.information_smoother`
+    (:func:`information_backward_into` into fresh arrays): (mean [T, d], cov [T, d, d], terminal mean,
+    terminal cov, K, k, Sigma_pi, info)."""
+    T, dx, d = F.shape
+    du = d - dx
+    mean, cov, s, S = np.empty((T, d)), np.empty((T, d, d)), np.empty(dx), np.empty((dx, dx))
+    K, k, Spi = np.empty((T, du, dx)), np.empty((T, du)), np.empty((T, du, du))
+    info = information_backward_into(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0, mean, cov, s, S, K, k, Spi)
+    return mean, cov, s, S, K, k, Spi, info
+
+
+@_jit
+def information_backward_into(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0, mean, cov, s, S, K, k, Spi):
+    """The backward elimination and forward marginals of :func:`i2c_fg.estep.information_smoother`, into
+    mean [T, d], cov [T, d, d], s [dx], S [dx, dx] (x_T's marginal), K [T, du, dx], k [T, du], Sigma_pi
+    [T, du, du].
 
     F [T, dx, d], c [T, dx], Q [T, dx, dx] (Omega + Sigma_eta): the dynamics' linear forms; Kp [T, du, dx],
     kp [T, du], Sp [T, du, du]: the control prior's; A [T, rows, d], r [T, rows]: the whitened measurement
     rows of each step over tau_t (zero rows pad); A_T [rows_T, dx], r_T: those of x_T; W0, w0: x_0's prior
     whitened (W0 = chol(P_0)^-1, w0 = W0 m_0).
-    Returns (mean [T, d], cov [T, d, d], terminal mean, terminal cov, K, k, Sigma_pi, info); info =
-    1 + the step whose control prior covariance is not positive definite, or -1 when x_0's posterior
-    factor is singular (0: fine).
+    Returns info: 1 + the step whose control prior covariance is not positive definite, or -1 when x_0's
+    posterior factor is singular (0: fine; else the outputs are not all written).
     """
     T, dx, d = F.shape
-    du = d - dx
     ncol = dx + d + 1
     rows = A.shape[1]
     # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
     F, c, Q, Kp, kp, Sp, A, r = (_unmanaged(F), _unmanaged(c), _unmanaged(Q), _unmanaged(Kp), _unmanaged(kp),
                                  _unmanaged(Sp), _unmanaged(A), _unmanaged(r))
-    K = np.empty((T, du, dx))
-    k = np.empty((T, du))
-    Spi = np.empty((T, du, du))
+    mean, cov, K, k, Spi = _unmanaged(mean), _unmanaged(cov), _unmanaged(K), _unmanaged(k), _unmanaged(Spi)
+    du = d - dx
     G = np.empty((T, dx, d))
     g = np.empty((T, dx))
     Sw = np.empty((T, dx, dx))
@@ -880,7 +892,7 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
     for t in range(T - 1, -1, -1):
         Lq = noise_root(Q[t])
         if cholesky_into(Sp[t], Lp, 0) != 0:
-            return (np.empty((T, d)), np.empty((T, d, d)), np.empty(dx), np.empty((dx, dx)), K, k, Spi, t + 1)
+            return t + 1
         nm = R.shape[0]
         nrow = max(nm + dx + du + rows, ncol)
         M[:nrow] = 0.0
@@ -982,18 +994,16 @@ def information_backward(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0):
     R0 = qr_r(M0)
     for i in range(dx):
         if R0[i, i] == 0.0:
-            return (np.empty((T, d)), np.empty((T, d, d)), np.empty(dx), np.empty((dx, dx)), K, k, Spi, -1)
+            return -1
     R0_inv = np.zeros((dx, dx))
     _upper_inverse(R0[:dx, :dx], R0_inv)
-    s = mv(R0_inv, R0[:dx, dx])
-    S = symmetrize(mmt(R0_inv, R0_inv))
-    mean = np.empty((T, d))
-    cov = np.empty((T, d, d))
+    s[:] = mv(R0_inv, R0[:dx, dx])
+    S[:] = symmetrize(mmt(R0_inv, R0_inv))
     cross = np.empty((d, dx))
     for t in range(T):  # tau_t = [x; K x + k + N(0, Sigma_pi)], x_{t+1} = G tau + g + N(0, Sw)
         condition_on_prior_into(s, S, K[t], k[t], Spi[t], mean[t], cov[t])
         affine_moments_into(G[t], g[t], Sw[t], mean[t], cov[t], s, S, cross)
-    return mean, cov, s, S, K, k, Spi, 0
+    return 0
 
 
 @_jit
@@ -1196,7 +1206,7 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
                    expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                    E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
                    roll, x_r0, K_r, k_r,
-                   dyn_affine, stage_affine, term_affine, py_f, py_h, py_h_T):
+                   dyn_affine, stage_affine, term_affine, py_f, py_h, py_h_T, smooth, W0, w0):
     """The forward sweeps of :func:`i2c_fg.estep.forward` for B graphs of the standard shape that share every
     family but x_0's prior, the control prior and alpha, side by side: f and h are called once per step on
     the stacked points of every start (B = 1: one sweep; h_T once per start). Per graph: x_0's prior (m0 [B, dx],
@@ -1221,6 +1231,16 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
     cost or the dynamics function returned an array of the wrong shape (a numba function that raised
     returns [0, 0]). A start that fails drops out of the later calls; the others go on. py_f, py_h, py_h_T:
     call the :func:`python_functions` block's Python function instead.
+
+    ``smooth`` (with a dynamics function, stage and terminal costs that are not affine): each start's
+    backward pass follows in the same call, as :func:`i2c_fg.estep.information_smoother` and the
+    posterior's expected costs would run it on the linearisation (the same kernels on the same arrays):
+    x_0's whitened prior (W0 [B, dx, dx], w0 [B, dx]), the cost rows whitened (:func:`whitened_rows_into`),
+    :func:`information_backward_into`, then the expected costs of the compiled h and h_T at the smoothed
+    marginals (a Python h's are the caller's). It returns (mean, cov, terminal mean, terminal cov, K, k,
+    Sigma_pi, expected costs [B, T + 1], smoothed [B], costed [B, 2]): smoothed[b] False when a step
+    failed or the marginals are not finite (the caller runs the backward pass itself, which says why);
+    costed[b]: the stage's and the terminal's expected costs are in (0 where not). Empty without ``smooth``.
     """
     f, h, h_T = _stage_at(f_at), _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
     # the terminal step's read-only inputs as (writeable-typed) aliases: the kernels' one array type
@@ -1320,9 +1340,48 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
                 status[b], step[b] = (3 if np.isfinite(S_y).all() else 6), T
                 continue
             log_lik[b] += ll
+    # the backward passes need the sweep's linearisation of every family but x_0's and the control prior's
+    smooth = smooth and condition and not dyn_affine and (r == 0 or not stage_affine) and (rT == 0 or not term_affine)
+    S = T if smooth else 0
+    sm_mean, sm_cov, sm_s, sm_S = np.empty((B, S, d)), np.empty((B, S, d, d)), np.empty((B, dx)), np.empty((B, dx, dx))
+    sm_K, sm_k, sm_Spi = np.empty((B, S, du, dx)), np.empty((B, S, du)), np.empty((B, S, du, du))
+    expected, smoothed, costed = np.zeros((B, S + 1)), np.zeros(B, dtype=np.bool_), np.zeros((B, 2), dtype=np.bool_)
+    if smooth:
+        W0, w0, E, y_star, xi, w_m, w_c = u(W0), u(w0), u(E), u(y_star), u(xi), u(w_m), u(w_c)
+        steps, steps_T = np.arange(T), np.full(1, T)
+        for b in range(B):
+            if status[b] != 0:
+                continue
+            A, r_A, A_T, r_T = np.zeros((T, r, d)), np.zeros((T, r)), np.zeros((rT, dx)), np.zeros(rT)
+            if whitened_rows_into(st_H[b], y_star, st_b[b], st_O[b], noise_y[b:b + 1], steps, A, r_A, 0, A_T, r_T,
+                                  0) != 0:
+                continue
+            noise_T = (np.eye(rT) / alpha[b]).reshape(1, rT, rT)
+            if whitened_rows_into(tm_H[b], y_T.reshape(1, rT), tm_b[b], tm_O[b], noise_T, steps_T, A, r_A, 0, A_T,
+                                  r_T, 0) != 0:
+                continue
+            if information_backward_into(dyn_H[b], dyn_b[b], dyn_O[b] + Q, lin_K[b], lin_k[b], lin_S[b], A, r_A, A_T,
+                                         r_T, W0[b], w0[b], sm_mean[b], sm_cov[b], sm_s[b], sm_S[b], sm_K[b], sm_k[b],
+                                         sm_Spi[b]) != 0:
+                continue
+            if not (math.isfinite(np.sum(sm_cov[b])) and math.isfinite(np.sum(sm_mean[b]))):
+                continue
+            smoothed[b] = True
+            stage_cost, terminal_cost = np.zeros(T), np.zeros(1)
+            if r == 0 or not py_h and _expected_costs_into(h, h_T, False, dx, E, y_star, sm_mean[b], sm_cov[b], xi,
+                                                           w_m, w_c, False, stage_cost) == 0:
+                costed[b, 0] = True
+                for t in range(T):
+                    expected[b, t] += stage_cost[t]
+            if rT == 0 or not py_h_T and _expected_costs_into(
+                    h, h_T, True, dx, E_T.reshape(1, rT, E_T.shape[1]), y_T.reshape(1, rT), sm_s[b].reshape(1, dx),
+                    sm_S[b].reshape(1, dx, dx), xi_x, w_m_x, w_c_x, False, terminal_cost) == 0:
+                costed[b, 1] = True
+                expected[b, T] += terminal_cost[0]
     return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, m, P),
             (lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O),
-            (x_r, u_r), log_lik, status, step)
+            (x_r, u_r), log_lik, status, step,
+            (sm_mean, sm_cov, sm_s, sm_S, sm_K, sm_k, sm_Spi, expected, smoothed, costed))
 
 
 @_jit
@@ -1643,12 +1702,18 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
     eigen-root) or -(1 + the step) whose features are not finite or of the wrong shape (0: fine); python:
     call the :func:`python_functions` block's Python h (h_T) instead."""
     h, h_T = _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
+    # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
+    out = np.empty(mean.shape[0])
+    info = _expected_costs_into(h, h_T, on_state, dx, _unmanaged(E), _unmanaged(target), _unmanaged(mean),
+                                _unmanaged(cov), _unmanaged(xi), _unmanaged(w_m), _unmanaged(w_c), python, out)
+    return out, info
+
+
+@_jit
+def _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python, out):
+    """:func:`_expected_costs` into out [S] (h, h_T: the model functions): info."""
     S, d = mean.shape
     n = xi.shape[0]
-    # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
-    E, target, mean, cov = _unmanaged(E), _unmanaged(target), _unmanaged(mean), _unmanaged(cov)
-    xi, w_m, w_c = _unmanaged(xi), _unmanaged(w_m), _unmanaged(w_c)
-    out = np.empty(S)
     L, X = np.zeros((d, d)), np.empty((n, d))
     Xx, U = np.empty((n, dx)), np.empty((n, d - dx))
     r = E.shape[1]
@@ -1656,7 +1721,7 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
     for s in range(S):
         cs, ms = cov[s], mean[s]
         if cholesky_into(cs, L, 0) != 0:
-            return out, s + 1
+            return s + 1
         points_into(ms, L, xi, X, True)
         if on_state:
             Z = _state(h_T, python, s, X)
@@ -1664,7 +1729,7 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
             _split_into(X, Xx, U, 0, dx)
             Z = _stage(h, python, 1, s, Xx, U)
         if not _shape_ok(Z, n, E.shape[2]):
-            return out, -(s + 1)
+            return -(s + 1)
         times_transpose_into(Z, 0, E[s], Y)
         mu_y[:] = 0.0
         total = 0.0
@@ -1673,7 +1738,7 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
                 mu_y[a] += w_m[i] * Y[i, a]
                 total += Y[i, a]
         if not math.isfinite(total):
-            return out, -(s + 1)
+            return -(s + 1)
         c = 0.0  # |y* - mu|^2 + tr S, tr S = sum_i w_c,i |y_i - mu|^2 (no S, no cross-covariance)
         for a in range(r):
             e = target[s, a] - mu_y[a]
@@ -1685,7 +1750,7 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
                 q += e * e
             c += w_c[i] * q
         out[s] = c
-    return out, 0
+    return 0
 
 
 @functools.cache
@@ -1716,7 +1781,7 @@ def _sweep_signature():
             flags, a4, a3, a4, a3, a4, a3, a4,
             a3, a2, a2, a1, a1, a2, a1, a1, a2, a1, a1, b,
             b, a2, a4, a3,
-            b, b, b, b, b, b)
+            b, b, b, b, b, b, b, a3, a2)
 
 
 @functools.cache
@@ -1881,21 +1946,24 @@ _HANDLED = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP
 
 def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                       E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
-                      python=(False, False, False), rollout=None):
+                      python=(False, False, False), rollout=None, smooth=None):
     """Run the compiled sweeps of B starts side by side; f, h, h_T are compiled model functions, or None for
     an affine (or absent) family or one whose ``python`` flag is set (called back from the
     :func:`python_functions` block; see :func:`_forward_sweep` for the arguments, the per-start ones with a
     leading B axis, and the results); rollout: (x_r0 [B, dx], K_r [B, T, du, dx], k_r [B, T, du]) of the
-    controllers whose noise-free rollouts ride along, or None."""
+    controllers whose noise-free rollouts ride along, or None; smooth: (W0 [B, dx, dx], w0 [B, dx]) of x_0's
+    whitened priors for the backward passes to follow in the same call, or None."""
     none_stage, none_state = _no_functions()
     py_f, py_h, py_h_T = (bool(p) for p in python)
     roll = rollout is not None
     B, dx, du = m0.shape[0], Q.shape[1], kc.shape[2]
     x_r0, K_r, k_r = ((np.zeros((B, dx)), np.zeros((B, 0, du, dx)), np.zeros((B, 0, du))) if rollout is None
                       else rollout)
+    W0, w0 = (np.zeros((B, dx, dx)), np.zeros((B, dx))) if smooth is None else smooth
     return _compiled_sweep()(
         _address(none_stage if f is None else f, STAGE_SIGNATURE),
         _address(none_stage if h is None else h, STAGE_SIGNATURE),
         _address(none_state if h_T is None else h_T, STATE_SIGNATURE), m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
         mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition, roll,
-        x_r0, K_r, k_r, f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T)
+        x_r0, K_r, k_r, f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T,
+        smooth is not None, W0, w0)

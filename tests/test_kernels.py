@@ -526,3 +526,42 @@ def test_a_model_function_of_the_wrong_signature_is_refused_before_the_compiled_
         kernels.expected_costs(stage, True, 2, E, target, mean, cov, xi, w_m, w_c)
     with pytest.raises(TypeError, match=r"expected a compiled f\(x, u\)"):
         kernels.expected_costs(poles.chain_features, False, 1, E, target, mean, cov, xi, w_m, w_c)
+
+
+def _posterior_fields(post):
+    return (post.mean, post.cov, post.terminal.mean, post.terminal.cov, post.expected_cost, post.controller.K,
+            post.controller.k, post.controller.cov)
+
+
+@pytest.mark.parametrize("python", [False, True])
+def test_the_backward_pass_in_the_compiled_sweep_equals_the_information_smoother_bit_for_bit(python):
+    """The E-step's backward pass and expected costs, run in the sweep's compiled call (``Forward.smoothed``),
+    are the information smoother's and the posterior's own (the same kernels on the same arrays), alone and
+    for B starts side by side; with a Python h the expected costs are left to the posterior's batched path."""
+    from i2c_fg.estep import _posterior, estep_batch, information_smoother
+
+    task = pendulum_task(python)
+    graphs = _batch_graphs(task, [0, 1, 2])
+    for graph, (post, fwd) in zip(graphs, [*estep_batch(graphs, i2c.Cubature())[:2], estep(graphs[2], i2c.Cubature())]):
+        assert fwd.smoothed is not None  # the fused path ran
+        assert len(fwd.smoothed[-1]) == (0 if python else 2)  # the cost families whose expected costs are in
+        generic = _posterior(graph, i2c.Cubature(), information_smoother(graph, fwd.linearization), fwd.log_likelihood)
+        for ours, theirs in zip(_posterior_fields(post), _posterior_fields(generic)):
+            np.testing.assert_array_equal(ours, theirs)
+        assert post.log_likelihood == generic.log_likelihood and post.cost_rank == generic.cost_rank
+    assert forward(graphs[0], i2c.Cubature()).smoothed is None  # the public forward sweep runs none
+
+
+def test_a_backward_pass_the_compiled_sweep_cannot_finish_is_left_to_the_smoother_which_says_why():
+    """x_0's whitened prior broken (NaN): the sweep's backward pass gives non-finite marginals, gives up,
+    and the information smoother runs and raises its own error."""
+    from i2c_fg.estep import information_smoother
+
+    graph = _batch_graphs(pendulum_task(False), [0])[0]
+    W0, w0 = graph.initial.whitened
+    graph.initial.__dict__["whitened"] = (np.full_like(W0, np.nan), w0)  # its cached property, broken
+    with pytest.raises(i2c.NumericalError, match="non-finite values in the smoothed") as fused:
+        estep(graph, i2c.Cubature())
+    with pytest.raises(i2c.NumericalError) as generic:
+        information_smoother(graph, forward(graph, i2c.Cubature()).linearization)
+    assert str(fused.value) == str(generic.value)
