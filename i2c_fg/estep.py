@@ -599,9 +599,7 @@ def _forward_of(graph, plan, condition, messages, rec, rollout, log_lik, smoothe
     """One graph's Forward from its rows of the compiled sweeps' results."""
     prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C = messages
     lin_K, lin_k, lin_S, st_H, st_b, st_O, dyn_H, dyn_b, dyn_O, tm_H, tm_b, tm_O = rec
-    _check_finite(("predicted state covariance", pred_cov), ("predicted mean", pred_mean),
-                  ("filtered mean", filt_mean))
-    lin = Linearization()
+    lin = Linearization()  # (the sweep checked its messages finite: status 10-12)
     for i, family in enumerate(graph.factors):
         if family.affine is not None:
             lin[i] = family.affine
@@ -631,7 +629,10 @@ _SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
                    6: "non-finite values in the cost innovation covariance",
                    7: "non-finite values in the predicted state covariance",
                    8: "{cost} factor: function returned an array of the wrong shape (or raised inside numba)",
-                   9: "dynamics factor: function returned an array of the wrong shape (or raised inside numba)"}
+                   9: "dynamics factor: function returned an array of the wrong shape (or raised inside numba)",
+                   10: "non-finite values in the predicted state covariance",
+                   11: "non-finite values in the predicted mean",
+                   12: "non-finite values in the filtered mean"}
 
 
 def _sweep_failure(status: int, step: int, horizon: int) -> NumericalError:

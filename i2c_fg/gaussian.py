@@ -53,7 +53,7 @@ class Gaussian:
         if not kernels.all_valid(mean, mean[:0], cov[None], _checks.SYMMETRY_TOL):
             return cls(mean, cov)
         gaussian = object.__new__(cls)
-        cov = symmetrize(cov)
+        cov = kernels.symmetrize(cov)  # in place (the caller gave it up): the constructor's symmetrize, compiled
         mean.setflags(write=False)
         cov.setflags(write=False)
         object.__setattr__(gaussian, "mean", mean)

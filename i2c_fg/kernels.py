@@ -1229,7 +1229,8 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
     lost definiteness of a cost innovation covariance, 4 of the predicted state covariance, 5 of a belief
     covariance, 6 and 7: the cost innovation or predicted state covariance became non-finite, 8 and 9: a
     cost or the dynamics function returned an array of the wrong shape (a numba function that raised
-    returns [0, 0]). A start that fails drops out of the later calls; the others go on. py_f, py_h, py_h_T:
+    returns [0, 0]), 10, 11 and 12: non-finite predicted state covariances, predicted or filtered means (the
+    first such step). A start that fails drops out of the later calls; the others go on. py_f, py_h, py_h_T:
     call the :func:`python_functions` block's Python function instead.
 
     ``smooth`` (with a dynamics function, stage and terminal costs that are not affine): each start's
@@ -1340,6 +1341,13 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
                 status[b], step[b] = (3 if np.isfinite(S_y).all() else 6), T
                 continue
             log_lik[b] += ll
+    for b in range(B):  # what the Python sweep checks before it hands the messages on, in its order
+        if status[b] == 0:
+            for code, rows in ((10, _first_nonfinite(pred_cov[b].reshape(T + 1, dx * dx))),
+                               (11, _first_nonfinite(pred_mean[b])), (12, _first_nonfinite(filt_mean[b]))):
+                if rows >= 0:
+                    status[b], step[b] = code, rows
+                    break
     # the backward passes need the sweep's linearisation of every family but x_0's and the control prior's
     smooth = smooth and condition and not dyn_affine and (r == 0 or not stage_affine) and (rT == 0 or not term_affine)
     S = T if smooth else 0
@@ -1523,6 +1531,20 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
                 status[b], step[b] = (4 if np.isfinite(Pb).all() else 7), t + 1
                 continue
             have_Lp[b] = True
+
+
+@_jit
+def _first_nonfinite(a):
+    """The first row of a [S, n] with a non-finite entry (-1: none)."""
+    for i in range(a.shape[0]):
+        total = 0.0
+        for j in range(a.shape[1]):
+            total += a[i, j]
+        if not math.isfinite(total):
+            for j in range(a.shape[1]):
+                if not math.isfinite(a[i, j]):
+                    return i
+    return -1
 
 
 @_jit

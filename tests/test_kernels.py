@@ -565,3 +565,14 @@ def test_a_backward_pass_the_compiled_sweep_cannot_finish_is_left_to_the_smoothe
     with pytest.raises(i2c.NumericalError) as generic:
         information_smoother(graph, forward(graph, i2c.Cubature()).linearization)
     assert str(fused.value) == str(generic.value)
+
+
+def test_the_sweeps_finiteness_check_names_the_first_row():
+    """The compiled sweep's check of its messages (status 10-12, the Python sweep's check before it hands
+    them on): the first row with a non-finite entry, a row whose sum overflows is finite."""
+    a = np.zeros((5, 3))
+    assert kernels._first_nonfinite(a) == -1
+    a[1] = [1e308, 1e308, 1e308]  # its sum overflows; every entry is finite
+    assert kernels._first_nonfinite(a) == -1
+    a[3, 2], a[4, 0] = np.nan, np.inf
+    assert kernels._first_nonfinite(a) == 3
