@@ -1233,15 +1233,15 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
     first such step). A start that fails drops out of the later calls; the others go on. py_f, py_h, py_h_T:
     call the :func:`python_functions` block's Python function instead.
 
-    ``smooth`` (with a dynamics function, stage and terminal costs that are not affine): each start's
-    backward pass follows in the same call, as :func:`i2c_fg.estep.information_smoother` and the
-    posterior's expected costs would run it on the linearisation (the same kernels on the same arrays):
-    x_0's whitened prior (W0 [B, dx, dx], w0 [B, dx]), the cost rows whitened (:func:`whitened_rows_into`),
-    :func:`information_backward_into`, then the expected costs of the compiled h and h_T at the smoothed
-    marginals (a Python h's are the caller's). It returns (mean, cov, terminal mean, terminal cov, K, k,
-    Sigma_pi, expected costs [B, T + 1], smoothed [B], costed [B, 2]): smoothed[b] False when a step
-    failed or the marginals are not finite (the caller runs the backward pass itself, which says why);
-    costed[b]: the stage's and the terminal's expected costs are in (0 where not). Empty without ``smooth``.
+    ``smooth`` (with a dynamics function): each start's backward pass follows in the same call, as
+    :func:`i2c_fg.estep.information_smoother` and the posterior's expected costs would run it on the
+    linearisation (the same kernels on the same arrays): x_0's whitened prior (W0 [B, dx, dx], w0 [B, dx]),
+    the cost rows whitened (:func:`whitened_rows_into`), :func:`information_backward_into`, then the
+    expected costs of the compiled h and h_T at the smoothed marginals (a Python or an affine cost's are
+    the caller's). It returns (mean, cov, terminal mean, terminal cov, K, k, Sigma_pi, expected costs
+    [B, T + 1], smoothed [B], costed [B, 2]): smoothed[b] False when a step failed or the marginals are not
+    finite (the caller runs the backward pass itself, which says why); costed[b]: the stage's and the
+    terminal's expected costs are in (0 where not). Empty without ``smooth``.
     """
     f, h, h_T = _stage_at(f_at), _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
     # the terminal step's read-only inputs as (writeable-typed) aliases: the kernels' one array type
@@ -1349,7 +1349,7 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
                     status[b], step[b] = code, rows
                     break
     # the backward passes need the sweep's linearisation of every family but x_0's and the control prior's
-    smooth = smooth and condition and not dyn_affine and (r == 0 or not stage_affine) and (rT == 0 or not term_affine)
+    smooth = smooth and condition and not dyn_affine
     S = T if smooth else 0
     sm_mean, sm_cov, sm_s, sm_S = np.empty((B, S, d)), np.empty((B, S, d, d)), np.empty((B, dx)), np.empty((B, dx, dx))
     sm_K, sm_k, sm_Spi = np.empty((B, S, du, dx)), np.empty((B, S, du)), np.empty((B, S, du, du))
@@ -1361,12 +1361,14 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
             if status[b] != 0:
                 continue
             A, r_A, A_T, r_T = np.zeros((T, r, d)), np.zeros((T, r)), np.zeros((rT, dx)), np.zeros(rT)
-            if whitened_rows_into(st_H[b], y_star, st_b[b], st_O[b], noise_y[b:b + 1], steps, A, r_A, 0, A_T, r_T,
-                                  0) != 0:
+            # an affine cost's linear form is (E, 0, 0) (CostFactor.affine), the others' the sweep's
+            H, b_H, O_H = (E, np.zeros((T, r)), np.zeros((T, r, r))) if stage_affine else (st_H[b], st_b[b], st_O[b])
+            if whitened_rows_into(H, y_star, b_H, O_H, noise_y[b:b + 1], steps, A, r_A, 0, A_T, r_T, 0) != 0:
                 continue
+            H, b_H, O_H = ((E_T.reshape(1, rT, E_T.shape[1]), np.zeros((1, rT)), np.zeros((1, rT, rT))) if term_affine
+                           else (tm_H[b], tm_b[b], tm_O[b]))
             noise_T = (np.eye(rT) / alpha[b]).reshape(1, rT, rT)
-            if whitened_rows_into(tm_H[b], y_T.reshape(1, rT), tm_b[b], tm_O[b], noise_T, steps_T, A, r_A, 0, A_T,
-                                  r_T, 0) != 0:
+            if whitened_rows_into(H, y_T.reshape(1, rT), b_H, O_H, noise_T, steps_T, A, r_A, 0, A_T, r_T, 0) != 0:
                 continue
             if information_backward_into(dyn_H[b], dyn_b[b], dyn_O[b] + Q, lin_K[b], lin_k[b], lin_S[b], A, r_A, A_T,
                                          r_T, W0[b], w0[b], sm_mean[b], sm_cov[b], sm_s[b], sm_S[b], sm_K[b], sm_k[b],
@@ -1376,12 +1378,13 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
                 continue
             smoothed[b] = True
             stage_cost, terminal_cost = np.zeros(T), np.zeros(1)
-            if r == 0 or not py_h and _expected_costs_into(h, h_T, False, dx, E, y_star, sm_mean[b], sm_cov[b], xi,
-                                                           w_m, w_c, False, stage_cost) == 0:
+            # the expected costs of the compiled cost functions (an affine or a Python cost's are the caller's)
+            if r == 0 or not (py_h or stage_affine) and _expected_costs_into(
+                    h, h_T, False, dx, E, y_star, sm_mean[b], sm_cov[b], xi, w_m, w_c, False, stage_cost) == 0:
                 costed[b, 0] = True
                 for t in range(T):
                     expected[b, t] += stage_cost[t]
-            if rT == 0 or not py_h_T and _expected_costs_into(
+            if rT == 0 or not (py_h_T or term_affine) and _expected_costs_into(
                     h, h_T, True, dx, E_T.reshape(1, rT, E_T.shape[1]), y_T.reshape(1, rT), sm_s[b].reshape(1, dx),
                     sm_S[b].reshape(1, dx, dx), xi_x, w_m_x, w_c_x, False, terminal_cost) == 0:
                 costed[b, 1] = True
