@@ -49,6 +49,9 @@ STATE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1])
 RANK_TOL = 1e-10
 
 _jit = nb.njit(cache=True, nogil=True)
+#: The sweep's small per-step kernels, inlined into it by numba (no call and no argument passing per use:
+#: measured 1-5 % of an EM iteration; the cold compile unchanged).
+_jit_inline = nb.njit(cache=True, nogil=True, inline="always")
 
 
 def _inputs(dtype=types.float64):
@@ -425,7 +428,7 @@ def condition_on_prior(m, P, K, k, Sigma):
     return mu, C
 
 
-@_jit
+@_jit_inline
 def condition_on_prior_into(m, P, K, k, Sigma, mu, C):
     """:func:`condition_on_prior` into mu [d], C [d, d]."""
     dx, du = m.shape[0], k.shape[0]
@@ -463,7 +466,7 @@ def expert_gaussian(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten):
     return Ko, ko, So
 
 
-@_jit
+@_jit_inline
 def expert_gaussian_into(m, K, k, S_cl, mu_u, S_ol, state_mean, whiten, Ko, ko, So, delta):
     """:func:`expert_gaussian` into Ko [du, dx], ko [du], So [du, du] (delta [du]: work space), allocating
     nothing (it runs at every step of the forward sweep)."""
@@ -593,7 +596,7 @@ def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
     return math.isfinite(total)
 
 
-@_jit
+@_jit_inline
 def root_times_into(R, G, C, lower):
     """C = R G (R [d, d]; ``lower``: R is lower triangular): the cross-covariance from root coordinates."""
     d, dy = G.shape
@@ -715,7 +718,7 @@ def predict(mu_y, S_y, C_vy, Q):
     return m, P, cross, info
 
 
-@_jit
+@_jit_inline
 def predict_into(mu_y, S_y, C_vy, Q, m, P, cross, L):
     """:func:`predict` into m [dx], P [dx, dx], cross [dx, d] and P's Cholesky factor L [dx, dx]: info."""
     d, dx = C_vy.shape
@@ -1558,7 +1561,7 @@ def _fail_all(status, step, code, t):
             status[b], step[b] = code, t
 
 
-@_jit
+@_jit_inline
 def _factor(C, L, Lp, reuse, dx):
     """chol(C) into L: with ``reuse``, C's leading [dx, dx] block is the predicted covariance whose factor Lp
     holds (its columns are copied, the rest computed): info."""
@@ -1570,7 +1573,7 @@ def _factor(C, L, Lp, reuse, dx):
     return cholesky_into(C, L, 0)
 
 
-@_jit
+@_jit_inline
 def _split_into(X, Xx, U, first, dx):
     """Rows first.. first + n of Xx and U: the x and u parts of X [n, d]."""
     n, d = X.shape
@@ -1581,14 +1584,14 @@ def _split_into(X, Xx, U, first, dx):
             U[first + i, j] = X[i, dx + j]
 
 
-@_jit
+@_jit_inline
 def _put_vector(dst, b, t, src):
     """dst[b, t] = src, element by element (no view of dst)."""
     for i in range(src.shape[0]):
         dst[b, t, i] = src[i]
 
 
-@_jit
+@_jit_inline
 def _put_matrix(dst, b, t, src):
     """dst[b, t] = src, element by element (no view of dst)."""
     for i in range(src.shape[0]):
