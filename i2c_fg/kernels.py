@@ -377,12 +377,12 @@ def whitening_stack(S):
 
 
 @_jit
-def noise_root(S):
-    """A square root L L^T = S of a PSD noise covariance [n, n]: Cholesky when every pivot is above
+def noise_root_into(S, L):
+    """A square root L L^T = S of a PSD noise covariance [n, n] into L: Cholesky when every pivot is above
     RANK_TOL x the largest diagonal entry, else the eigen-root with the directions at or below RANK_TOL
     x the largest eigenvalue zeroed (zero for a zero S)."""
     n = S.shape[0]
-    L, info = cholesky(S)
+    info = cholesky_into(S, L, 0)
     top = 0.0
     for i in range(n):
         top = max(top, S[i, i])
@@ -391,18 +391,17 @@ def noise_root(S):
         for i in range(n):
             small = min(small, L[i, i] ** 2)
         if small > RANK_TOL * top:
-            return L
+            return
+    L[:] = 0.0
     if top <= 0.0:
-        return np.zeros((n, n))
+        return
     lam, V = np.linalg.eigh(0.5 * (S + S.T))
-    root = np.zeros((n, n))
     cut = RANK_TOL * lam[n - 1]
     for j in range(n):
         if lam[j] > cut:
             s = math.sqrt(lam[j])
             for i in range(n):
-                root[i, j] = V[i, j] * s
-    return root
+                L[i, j] = V[i, j] * s
 
 
 @_jit
@@ -886,14 +885,14 @@ def information_backward_into(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0, mean,
     G = np.empty((T, dx, d))
     g = np.empty((T, dx))
     Sw = np.empty((T, dx, dx))
-    # work space: the loop allocates nothing but the dynamics noise root
+    # work space: the loop allocates nothing
     M = np.zeros((max(max(A_T.shape[0], dx) + dx + du + rows, ncol), ncol))
-    Lp, Wpi = np.zeros((du, du)), np.zeros((du, du))
+    Lq, Lp, Wpi = np.zeros((dx, dx)), np.zeros((du, du)), np.zeros((du, du))
     Ruu_inv, Rww_inv, LqRi = np.zeros((du, du)), np.zeros((dx, dx)), np.empty((dx, dx))
     R, dv = A_T.copy(), r_T.copy()  # the message from x_{t+1}: R x = dv (+ noise)
     R_next, dv_next = np.empty((dx, dx)), np.empty(dx)
     for t in range(T - 1, -1, -1):
-        Lq = noise_root(Q[t])
+        noise_root_into(Q[t], Lq)
         if cholesky_into(Sp[t], Lp, 0) != 0:
             return t + 1
         nm = R.shape[0]
