@@ -30,6 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .baselines import ilqr
+from .gaussian import NumericalError
 from .policy import LinearGaussianPolicy
 from .problem import Task
 from .rollout import affine_rollouts, rollout
@@ -66,13 +67,30 @@ def polish(task: Task, policy, iterations: int = 100, tol: float = 1e-7) -> Poli
     """Gauss-Newton (box-DDP) iterations from the rollout of ``policy`` (steps 1-2 of the module docstring).
 
     iterations: at most this many; tol: the relative cost change at which it stops.
+    Raises NumericalError at the time step where the rollout of ``policy`` leaves the finite numbers (the
+    dynamics f returned non-finite values there, or the policy did): there is nothing to polish about.
     """
     start = time.perf_counter()
     with np.errstate(over="ignore", invalid="ignore"):  # rejected line-search steps may overflow the model
-        _, actions = rollout(task, policy, task.x0.mean)
+        states, actions = rollout(task, policy, task.x0.mean)
+        _check_finite(states, actions)
         result = ilqr(task, iterations=iterations, initial_actions=actions, lambda_init=1e-3, tol_fun=tol)
     T, du = result.actions.shape
     prior = LinearGaussianPolicy(result.policy.K, result.policy.k,
                                  PRIOR_VARIANCE * np.broadcast_to(np.eye(du), (T, du, du)))
     return Polished(result.states, result.actions, result.cost, prior, result.iterations, result.converged,
                     time.perf_counter() - start)
+
+
+def _check_finite(states: np.ndarray, actions: np.ndarray) -> None:
+    """Raise NumericalError at the first step t where a_t = pi(t, x_t) or x_{t+1} = f(x_t, a_t) is non-finite
+    (x_0, the mean initial state, is validated finite): states [T+1, dx], actions [T, du]."""
+    bad_action = ~np.isfinite(actions).all(axis=1)
+    bad_state = ~np.isfinite(states[1:]).all(axis=1)
+    if not (bad_action.any() or bad_state.any()):
+        return
+    t = int(np.argmax(bad_action | bad_state))
+    if bad_action[t]:
+        raise NumericalError("the controller to polish returned non-finite actions on its rollout", time_step=t)
+    raise NumericalError("the dynamics f returned non-finite values on the rollout of the controller to polish",
+                         time_step=t)

@@ -341,7 +341,7 @@ class I2C:
         (the risk-sensitive recursion P~ = (P^-1 + alpha Sigma_eta)^-1 discounts the cost of noise), and its
         plan is then no estimate of what the policy achieves.
 
-        Raises NumericalError naming the (1-based) iteration and the time step when a covariance
+        Raises NumericalError naming the (1-based) iteration, its phase and the time step when a covariance
         loses definiteness, a value becomes non-finite or the user's functions fail numerically; its
         ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none).
 
@@ -415,6 +415,8 @@ REFINE_PATIENCE = 3
 REFINE_TOL = 1e-4
 #: Planned and rollout costs further apart than this factor trigger a warning (see ``I2C.fit``).
 PLAN_ROLLOUT_FACTOR = 10.0
+#: The failures inside fit that are reported as a NumericalError at their iteration and phase.
+_NUMERICAL = (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError)
 
 
 class _Run:
@@ -497,8 +499,8 @@ class _Run:
                 self.ahead = (new_prior, new_alpha, following, answer)
             else:
                 achieved = yield monitor
-        except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
-            raise _located(error, i, self.best) from error
+        except _NUMERICAL as error:
+            raise _located(error, i, self.best, phase) from error
         self._record(i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved,
                      time.perf_counter() - start, phase)
         return new_alpha, new_prior
@@ -514,8 +516,8 @@ class _Run:
             graph = self.graph.with_prior(polished.prior, alpha)
             posterior, fwd = yield EStepRequest(graph, solver.backend, solver.smoother)
             achieved = yield RolloutRequest(self.task, posterior.policy(), _rollout_cost)
-        except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
-            raise _located(error, i, self.best) from error
+        except _NUMERICAL as error:
+            raise _located(error, i, self.best, "polish") from error
         if not achieved < self.last_rollout():
             return
         self._record(i, graph, posterior, fwd, alpha, alpha, posterior.policy(), float("nan"), float("nan"),
@@ -562,11 +564,12 @@ def _warn_if_plan_disagrees(result) -> None:
                       RuntimeWarning, stacklevel=3)
 
 
-def _located(error: Exception, iteration: int, best) -> NumericalError:
-    """Any numerical failure inside fit as a NumericalError at its (1-based) iteration, carrying ``best``."""
+def _located(error: Exception, iteration: int, best, phase: str | None = None) -> NumericalError:
+    """Any numerical failure inside fit as a NumericalError at its (1-based) iteration of ``phase``, carrying
+    ``best``."""
     if isinstance(error, NumericalError):
-        return error.at_iteration(iteration, best)
-    return NumericalError(f"{type(error).__name__}: {error}").at_iteration(iteration, best)
+        return error.at_iteration(iteration, best, phase)
+    return NumericalError(f"{type(error).__name__}: {error}").at_iteration(iteration, best, phase)
 
 
 def default_beta(task: Task) -> BetaSchedule:

@@ -194,26 +194,46 @@ def linear_from_moments(mu_y: np.ndarray, S_y: np.ndarray, C_xy: np.ndarray, m: 
 class NumericalError(RuntimeError):
     """Numerical trouble during a solve: a covariance lost definiteness or a value became non-finite.
 
-    iteration (1-based, as the progress lines count) and time_step say where; result holds the best
-    result reached before the failure by the EM objective (an :class:`~i2c_fg.em.I2CResult`), or None.
+    iteration (1-based, as the progress lines count), phase (the phase of ``I2C.fit`` it belongs to: "em",
+    "refine" or "polish"; None: "em") and time_step say where; in an MPC episode control_step is the
+    episode's step whose planning failed, phase "warm start" when it was the warm start, and time_step the
+    step within its window. result holds the best result reached before the failure by the EM objective
+    (an :class:`~i2c_fg.em.I2CResult`), or None.
     """
 
     def __init__(self, message: str, time_step: int | None = None, iteration: int | None = None,
-                 result=None) -> None:
+                 result=None, phase: str | None = None, control_step: int | None = None) -> None:
         self.detail = message
         self.time_step = time_step
         self.iteration = iteration
         self.result = result
+        self.phase = phase
+        self.control_step = control_step
         super().__init__(self._text())
 
     def _text(self) -> str:
         where = []
+        if self.control_step is not None:
+            where.append(f"MPC control step {self.control_step}")
+            if self.phase is not None:
+                where.append(self.phase)
         if self.iteration is not None:
-            where.append(f"EM iteration {self.iteration}")
+            where.append(fit_location(self.iteration, self.phase))
         if self.time_step is not None:
-            where.append(f"time step {self.time_step}")
+            where.append(f"{'window step' if self.control_step is not None else 'time step'} {self.time_step}")
         return f"{self.detail} ({', '.join(where)})" if where else self.detail
 
-    def at_iteration(self, iteration: int, result=None) -> NumericalError:
-        """The same error, located at an EM iteration and carrying the best result so far."""
-        return NumericalError(self.detail, self.time_step, iteration, result)
+    def at_iteration(self, iteration: int, result=None, phase: str | None = None) -> NumericalError:
+        """The same error, located at an iteration of ``fit`` (in ``phase``) and carrying the best result so far."""
+        return NumericalError(self.detail, self.time_step, iteration, result, phase)
+
+    def at_control_step(self, control_step: int, phase: str | None = None) -> NumericalError:
+        """The same error, located at an MPC episode's control step (its time step is the window's)."""
+        return NumericalError(self.detail, self.time_step, None, self.result, phase, control_step)
+
+
+def fit_location(iteration: int, phase: str | None = None) -> str:
+    """Where in ``I2C.fit`` an iteration is, as messages say it: "EM iteration 3", "polish phase, iteration 21"."""
+    if phase is None or phase == "em":
+        return f"EM iteration {iteration}"
+    return f"{phase} phase, iteration {iteration}"

@@ -138,6 +138,52 @@ def test_non_finite_dynamics_are_reported_with_iteration_and_time_step_and_best_
     assert error.result.posterior.log_likelihood == error.result.history.log_likelihood.max()
 
 
+def _switched_task():
+    """A nonlinear task whose dynamics switch, when told, to returning NaN or raising the user's own error."""
+    mode = {"now": None}
+
+    def f(x, u):
+        if mode["now"] == "raise":
+            raise KeyError("the user's model failed")
+        out = x + 0.1 * np.concatenate([x[:, 1:], np.sin(u)], axis=1)
+        if mode["now"] == "nan":
+            out[:] = np.nan
+        return out
+
+    dyn = i2c.FunctionDynamics(f, 2, 1, noise_cov=1e-4 * np.eye(2))
+    cost = i2c.QuadraticCost(np.zeros(3), np.eye(3))
+    return i2c.Task(dyn, cost, i2c.Gaussian(np.ones(2), 1e-2 * np.eye(2)), horizon=10), mode
+
+
+def _switch_after(mode: dict, iteration: int, to: str):
+    def callback(i, posterior, alpha):
+        if i == iteration:
+            mode["now"] = to
+    return callback
+
+
+def test_a_failure_in_the_polish_names_the_dynamics_the_phase_and_the_time_step_and_keeps_the_best_result():
+    task, mode = _switched_task()
+    solver = i2c.I2C(task, alpha_update="fixed")
+    with pytest.raises(i2c.NumericalError) as info:
+        solver.fit(iterations=3, refine=0, polish=5, callback=_switch_after(mode, 3, "nan"))
+    error = info.value
+    # f(x_0, u_0) on the rollout of the EM controller is the first non-finite value: time step 0
+    assert (error.phase, error.iteration, error.time_step) == ("polish", 4, 0)
+    assert str(error) == ("the dynamics f returned non-finite values on the rollout of the controller to polish "
+                          "(polish phase, iteration 4, time step 0)")
+    assert error.result is not None and error.result.history.iterations == 3
+
+
+def test_a_failure_in_the_refine_phase_names_it():
+    task, mode = _switched_task()
+    # iteration 3's E-step ran with iteration 2's (before the switch); iteration 4's is the first to fail
+    with pytest.raises(i2c.NumericalError, match=r"\(refine phase, iteration 4, time step 0\)") as info:
+        i2c.I2C(task, alpha_update="fixed").fit(iterations=1, refine=3, polish=0,
+                                                callback=_switch_after(mode, 2, "nan"))
+    assert info.value.phase == "refine" and info.value.result is not None
+
+
 def test_lost_definiteness_is_reported():
     """A hugely unstable system overflows the covariance recursion: detected, not propagated."""
     dyn = i2c.LinearDynamics(np.array([[1e90]]), np.array([[1.0]]))
