@@ -47,7 +47,7 @@ from .converge import polish as polish_plan
 from .converge import rollout_cost
 from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_kl
 from .estep import SMOOTHERS, Posterior, prior_marginals
-from .gaussian import Gaussian, NumericalError
+from .gaussian import Gaussian, NumericalError, fit_location
 from .graph import ControlGraph, Linearization
 from .inference import resolve
 from .multistart import EStepRequest, FusedRequest, RolloutRequest, Starts, drive, fit_starts, start_priors
@@ -343,7 +343,9 @@ class I2C:
 
         Raises NumericalError naming the (1-based) iteration, its phase and the time step when a covariance
         loses definiteness, a value becomes non-finite or the user's functions fail numerically; its
-        ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none).
+        ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none). Any
+        other exception (one the user's f or h raises, say) propagates as it is, with a note naming the
+        phase and iteration (``error.__notes__``, shown in its traceback).
 
         With ``starts`` (see the class), every start runs these phases in lock step, one iteration of each
         per round: ``max_time`` bounds them all together, progress lines carry a "start b/B" tag (and one
@@ -382,6 +384,9 @@ class I2C:
             alpha = self.alpha_update.start(self.alpha, self.graph.with_prior(self.prior, self.alpha), self.backend)
         except (NumericalError, np.linalg.LinAlgError) as error:
             raise _located(error, 0, None) from error
+        except Exception as error:  # the user's f or h, say: its own type, with where it happened
+            run.note(error, "alpha_update.start, before EM iteration 1")
+            raise
         prior = self.prior
         for n in range(iterations):
             if run.out_of_time():
@@ -415,7 +420,8 @@ REFINE_PATIENCE = 3
 REFINE_TOL = 1e-4
 #: Planned and rollout costs further apart than this factor trigger a warning (see ``I2C.fit``).
 PLAN_ROLLOUT_FACTOR = 10.0
-#: The failures inside fit that are reported as a NumericalError at their iteration and phase.
+#: The failures inside fit that are reported as a NumericalError at their iteration and phase (any other error,
+#: such as one the user's f or h raises, keeps its type and gets a note saying where it happened).
 _NUMERICAL = (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError)
 
 
@@ -501,6 +507,9 @@ class _Run:
                 achieved = yield monitor
         except _NUMERICAL as error:
             raise _located(error, i, self.best, phase) from error
+        except Exception as error:
+            self.note(error, fit_location(i, phase))
+            raise
         self._record(i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved,
                      time.perf_counter() - start, phase)
         return new_alpha, new_prior
@@ -518,10 +527,19 @@ class _Run:
             achieved = yield RolloutRequest(self.task, posterior.policy(), _rollout_cost)
         except _NUMERICAL as error:
             raise _located(error, i, self.best, "polish") from error
+        except Exception as error:
+            self.note(error, fit_location(i, "polish"))
+            raise
         if not achieved < self.last_rollout():
             return
         self._record(i, graph, posterior, fwd, alpha, alpha, posterior.policy(), float("nan"), float("nan"),
                      achieved, time.perf_counter() - start, "polish")
+
+    def note(self, error: Exception, where: str) -> None:
+        """Say where in the fit an error that is not numerical (the user's f or h raised, say) happened, as a
+        note on the error itself: its type stays the user's to catch."""
+        tag = f" ({self.tag.strip()})" if self.tag else ""  # a multi-start's "start b/B"
+        error.add_note(f"(raised in I2C.fit{tag}, {where})")
 
     def _record(self, i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved, elapsed,
                 phase) -> None:

@@ -184,6 +184,19 @@ def test_a_failure_in_the_refine_phase_names_it():
     assert info.value.phase == "refine" and info.value.result is not None
 
 
+@pytest.mark.parametrize("phases, switch, where", [
+    ({"iterations": 4, "refine": 0, "polish": 0}, 2, "EM iteration 3"),
+    ({"iterations": 1, "refine": 3, "polish": 0}, 1, "refine phase, iteration 2"),
+    ({"iterations": 3, "refine": 0, "polish": 5}, 3, "polish phase, iteration 4"),
+])
+def test_an_error_the_users_function_raises_keeps_its_type_with_a_note_naming_phase_and_iteration(phases, switch,
+                                                                                                  where):
+    task, mode = _switched_task()
+    with pytest.raises(KeyError, match="the user's model failed") as info:
+        i2c.I2C(task, alpha_update="fixed").fit(callback=_switch_after(mode, switch, "raise"), **phases)
+    assert info.value.__notes__ == [f"(raised in I2C.fit, {where})"]
+
+
 def test_lost_definiteness_is_reported():
     """A hugely unstable system overflows the covariance recursion: detected, not propagated."""
     dyn = i2c.LinearDynamics(np.array([[1e90]]), np.array([[1.0]]))
