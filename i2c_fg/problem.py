@@ -387,6 +387,9 @@ class Task:
             _probe("measurement g", self.measurement(self.x0.mean[None, :]), (1, self.measurement.dim_y))
         probe_x, probe_u = self.x0.mean[None, :], np.zeros((1, du))
         _probe("dynamics f", self.dynamics(probe_x, probe_u, 0), (1, dx))
+        if self.dynamics.jacobian is not None:
+            _probe("dynamics jacobian", self.dynamics.jacobian(probe_x, probe_u), (1, dx, dx + du),
+                   "[N, dx, dx + du]")
         dz = self.cost.dim_z
         if self.cost.h is None and dz != dx + du:
             raise ValueError(f"target must have dz = dx + du = {dx + du} when h is None (z = [x; u]), got {dz}")
@@ -454,9 +457,12 @@ class Task:
         return costs[0] if single else costs
 
 
-def _probe(name: str, value: Array, shape: tuple[int, ...]) -> None:
+def _probe(name: str, value: Array, shape: tuple[int, ...], symbols: str | None = None) -> None:
+    """Check a model function's value at the initial state (a batch of one) has ``shape`` (its shape for N rows
+    in ``symbols``, when given) and is finite."""
     value = np.asarray(value)
     if value.shape != shape:
-        raise ValueError(f"{name} must return shape {list(shape)} for a batch of one, got shape {list(value.shape)}")
+        expected = f"{symbols} = {list(shape)}" if symbols is not None else f"{list(shape)}"
+        raise ValueError(f"{name} must return shape {expected} for a batch of one, got shape {list(value.shape)}")
     if not np.all(np.isfinite(value)):
         raise ValueError(f"{name} returned non-finite values at the initial state: {value.ravel()}")

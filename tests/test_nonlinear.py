@@ -135,6 +135,8 @@ def test_linearize_uses_the_models_jacobian_when_given():
     jac = lambda x, u: calls.append(1) or jacobian(x, u)
     with_jac = i2c.Task(i2c.FunctionDynamics(pendulum.dynamics, 2, 1, noise_cov=base.dynamics.noise_cov,
                                              jacobian=jac), base.cost, base.x0, 20)
+    assert len(calls) == 1  # the Task's probe of its shape at the initial state
+    calls.clear()
     prior = i2c.LinearGaussianPolicy.open_loop(np.full((20, 1), 0.3), np.eye(1), 20, 2)
     fd = estep(ControlGraph.from_task(base, prior, 0.1), i2c.Linearize())[0]
     exact = estep(ControlGraph.from_task(with_jac, prior, 0.1), i2c.Linearize())[0]

@@ -39,6 +39,10 @@ def test_valid_task_builds():
      r"cost h must return shape \[1, 3\] for a batch of one, got shape \[1, 2\]"),
     (lambda: _task(dynamics=i2c.FunctionDynamics(lambda x, u: x[:, :1], 2, 1)),
      r"dynamics f must return shape \[1, 2\].*got shape \[1, 1\]"),
+    (lambda: _task(dynamics=i2c.FunctionDynamics(lambda x, u: x, 2, 1,
+                                                 jacobian=lambda x, u: np.zeros((x.shape[0], 2, 2)))),
+     r"dynamics jacobian must return shape \[N, dx, dx \+ du\] = \[1, 2, 3\] for a batch of one, got shape "
+     r"\[1, 2, 2\]"),
 ])
 def test_shape_errors(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -62,6 +66,8 @@ def test_non_finite_values(value):
         i2c.Gaussian(np.array([0.0, value]), np.eye(2))
     with pytest.raises(ValueError, match="dynamics f returned non-finite values"):
         _task(dynamics=i2c.FunctionDynamics(lambda x, u: x + value, 2, 1))
+    with pytest.raises(ValueError, match="dynamics jacobian returned non-finite values"):
+        _task(dynamics=i2c.FunctionDynamics(lambda x, u: x, 2, 1, jacobian=lambda x, u: np.full((1, 2, 3), value)))
 
 
 def test_symmetry():
