@@ -28,12 +28,8 @@ import dataclasses
 import importlib
 import json
 import math
-import os
-import secrets
-import shutil
 import signal
 import sys
-import tempfile
 import threading
 from pathlib import Path
 
@@ -49,120 +45,13 @@ from .gaussian import NumericalError
 from .inference import MonteCarlo
 from .inference import names as backend_names
 from .lqr import task_lqr
+from .output import OutputDir, OutputError, UsageError
 from .plant import make_plant
 from .rollout import rollout
 
 #: Interrupted by the user (SIGINT): the shell's 128 + 2.
 EXIT_INTERRUPTED = 130
 SOLVE_OUTPUTS = "trajectory.png, history.png, gains.png, rollout.gif (tasks with a plant), result.npz, summary.json"
-
-
-class UsageError(Exception):
-    """A bad command-line argument (reported in one line, exit status 2)."""
-
-
-class OutputError(Exception):
-    """Writing the outputs failed after the work was done (one line, exit status 1)."""
-
-
-# ---- output directories: probed up front, staged, replaced as a whole -------------------------------------------
-
-class OutputDir:
-    """The target of ``--out``: checked before any work, then filled through a staging directory.
-
-    The staging directory is created in the target's nearest existing ancestor (so the
-    final rename stays on one file system) and renamed onto the target when every
-    file is written; the swap runs with SIGINT blocked, so an interrupt lands before
-    it (nothing changed) or after it (everything written).
-    """
-
-    def __init__(self, raw: str, force: bool) -> None:
-        if raw.strip() == "":
-            raise UsageError("--out must name a directory, got an empty string")
-        self.target = Path(raw).expanduser().absolute()
-        self.shown = raw
-        cwd = Path.cwd().resolve()
-        resolved = self.target.resolve()
-        if resolved == cwd or resolved in cwd.parents:
-            raise UsageError(f"--out {raw} is the current directory or one of its parents; name a new directory")
-        if self.target.exists() and not self.target.is_dir():
-            raise UsageError(f"--out {raw} exists and is not a directory")
-        if self.target.is_dir() and any(self.target.iterdir()) and not force:
-            raise UsageError(f"--out {raw} is not empty; use --force to replace it as a whole")
-        self.ancestor = self.target.parent
-        while not self.ancestor.exists():
-            self.ancestor = self.ancestor.parent
-        if not self.ancestor.is_dir():
-            raise UsageError(f"--out {raw} cannot be created: {self.ancestor} is not a directory")
-        probe = self._fresh(".i2c-fg-probe-")
-        try:
-            probe.mkdir()
-            (probe / "probe").write_bytes(b"")
-            (probe / "probe").unlink()
-            probe.rmdir()
-        except OSError as error:
-            shutil.rmtree(probe, ignore_errors=True)
-            raise UsageError(f"--out {raw} is not writable: cannot create files in {self.ancestor} "
-                             f"({error.strerror or error})") from None
-
-    def _fresh(self, prefix: str) -> Path:
-        return self.ancestor / f"{prefix}{self.target.name}-{secrets.token_hex(4)}"
-
-    def stage(self) -> Path:
-        """A new empty staging directory (mode from the umask, like any new directory)."""
-        staging = self._fresh(".i2c-fg-staging-")
-        staging.mkdir()
-        return staging
-
-    def commit(self, staging: Path) -> list[str]:
-        """Replace the target by ``staging``; return the names written."""
-        names = sorted(p.name for p in staging.iterdir())
-        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        try:
-            self.target.parent.mkdir(parents=True, exist_ok=True)
-            if self.target.exists():
-                old = self._fresh(".i2c-fg-replaced-")
-                os.rename(self.target, old)
-                try:
-                    os.rename(staging, self.target)
-                except OSError:
-                    os.rename(old, self.target)
-                    raise
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(staging, self.target)
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-        return names
-
-    def write(self, fill, keep=None) -> list[str]:
-        """Stage, ``fill(staging)``, commit. On failure the staging directory is removed; an OSError
-        becomes an OutputError that says where ``keep(directory)`` (if given) saved the essentials."""
-        staging = None
-        try:
-            staging = self.stage()
-            fill(staging)
-            names = self.commit(staging)
-            staging = None
-            return names
-        except OSError as error:
-            reason = f"could not write --out {self.shown} ({error.strerror or error})"
-            raise OutputError(f"{reason}; {_keep(keep)}") from None
-        finally:
-            if staging is not None:
-                shutil.rmtree(staging, ignore_errors=True)
-
-
-def _keep(keep) -> str:
-    """Save the essentials through ``keep(directory)`` in a new temporary directory; say where."""
-    if keep is None:
-        return "nothing was written"
-    try:
-        kept = Path(tempfile.mkdtemp(prefix="i2c-fg-result-"))
-        keep(kept)
-    except OSError as error:
-        return f"the result could not be kept either ({error.strerror or error})"
-    return f"the result ({', '.join(sorted(p.name for p in kept.iterdir()))}) is kept in {kept}"
 
 
 # ---- arguments ----------------------------------------------------------------------------------------------------

@@ -79,9 +79,10 @@ from .em import CONTROLLERS as PRIOR_UPDATES
 from .em import CalibratedAlpha, initial_prior
 from .estep import Posterior, estep
 from .estimation import KalmanFilter, check_sensor
-from .gaussian import Gaussian, psd_root
+from .gaussian import Gaussian, NumericalError, psd_root
 from .graph import ControlGraph
 from .inference import resolve
+from .output import OutputDir, OutputError, UsageError
 from .plant import make_plant
 from .plotting import gif
 from .policy import LinearGaussianPolicy
@@ -576,57 +577,60 @@ DISTURBANCES: Mapping[str, Callable[[int], Array]] = {"cartpole": _cartpole_kick
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="i2c-fg mpc", description="Closed-loop MPC episodes (i2c or iLQR) on a task's plant; writes plots, a GIF "
-        "of the first episode and summary.json (costs, success, percentiles).")
+        "of the first episode and summary.json (costs, success, percentiles). The output directory appears only when "
+        "every file is written.")
     parser.add_argument("task", help="quadcopter (partially observed, filter over its sensor) or cartpole "
                         "(fully observed, with process noise and a push)")
     parser.add_argument("--method", default="i2c", help="i2c or ilqr (default i2c)")
     parser.add_argument("--controller", default="feedback", help="feedback or open_loop (default feedback)")
-    parser.add_argument("--noise", default="low", help="quadcopter sensor noise: low or high (default low)")
+    parser.add_argument("--noise", default=None, help="the quadcopter's sensor noise: low or high (default low); "
+                        "the cart-pole is fully observed and has no sensor")
     parser.add_argument("--seeds", default="5", help="number of seeded episodes (default 5)")
     parser.add_argument("--plant", default="pybullet", help="pybullet or model (default pybullet)")
-    parser.add_argument("--out", default="mpc-out", help="output directory (default mpc-out)")
+    parser.add_argument("--out", default="mpc-out", help="output directory, new or empty, or replaced with --force "
+                        "(default mpc-out)")
+    parser.add_argument("--force", action="store_true", help="replace a non-empty --out directory as a whole")
     return parser
-
-
-class _Usage(Exception):
-    pass
 
 
 def _arguments(argv: list[str]):
     parser = _parser()
-    parser.error = lambda message: (_ for _ in ()).throw(_Usage(message))  # one line, no usage block
+    parser.error = lambda message: (_ for _ in ()).throw(UsageError(message))  # one line, no usage block
     args = parser.parse_args(argv)
     if args.task not in DEFAULTS:
-        raise _Usage(f"task must be one of {', '.join(sorted(DEFAULTS))}, got {args.task!r}")
+        raise UsageError(f"task must be one of {', '.join(sorted(DEFAULTS))}, got {args.task!r}")
     _choice_usage("--method", args.method, METHODS)
     _choice_usage("--controller", args.controller, CONTROLLERS)
-    _choice_usage("--noise", args.noise, tuple(quadcopter.MEASUREMENT_NOISE))
+    if args.task == "quadcopter":
+        args.noise = "low" if args.noise is None else args.noise
+        _choice_usage("--noise", args.noise, tuple(quadcopter.MEASUREMENT_NOISE))
+    elif args.noise is not None:
+        raise UsageError(f"--noise is the quadcopter's sensor noise; {args.task} is fully observed (no sensor), "
+                         f"got --noise {args.noise}")
     _choice_usage("--plant", args.plant, PLANTS)
     try:
         args.seeds = int(args.seeds)
     except ValueError:
-        raise _Usage(f"--seeds must be an integer >= 1, got {args.seeds!r}") from None
+        raise UsageError(f"--seeds must be an integer >= 1, got {args.seeds!r}") from None
     if args.seeds < 1:
-        raise _Usage(f"--seeds must be an integer >= 1, got {args.seeds}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise _Usage(f"--out must be a directory, got the file {out}")
-    args.out = out
+        raise UsageError(f"--seeds must be an integer >= 1, got {args.seeds}")
+    args.out = OutputDir(args.out, args.force)
     return args
 
 
 def _choice_usage(flag: str, value: str, options: tuple[str, ...]) -> None:
     if value not in options:
-        raise _Usage(f"{flag} must be one of {', '.join(options)}, got {value!r}")
+        raise UsageError(f"{flag} must be one of {', '.join(options)}, got {value!r}")
 
 
 def main(argv: list[str]) -> int:
     """``i2c-fg mpc TASK [--method i2c|ilqr] [--controller feedback|open_loop] [--noise low|high] [--seeds N]
-    [--plant pybullet|model] [--out DIR]`` (argv without the ``mpc`` word). Returns the exit status: 0 done,
-    2 bad arguments (one line on stderr)."""
+    [--plant pybullet|model] [--out DIR [--force]]`` (argv without the ``mpc`` word). Returns the exit status,
+    as ``i2c-fg solve`` (:mod:`i2c_fg.output`): 0 done, 1 an episode or the writing failed, 2 a bad argument
+    (one line on stderr, before any work)."""
     try:
         args = _arguments(list(argv))
-    except _Usage as error:
+    except UsageError as error:
         print(f"i2c-fg mpc: {error}", file=sys.stderr)
         return 2
     except SystemExit as exit_:  # --help
@@ -640,23 +644,22 @@ def main(argv: list[str]) -> int:
         mpc = MPC(task, method=args.method, controller=args.controller, observation="full",
                   ilqr_cost_scale=1.0)
         disturbance = DISTURBANCES.get(args.task)
-    args.out.mkdir(parents=True, exist_ok=True)
     episodes = []
     for seed in range(args.seeds):
-        episode = mpc.run(seed, plant=args.plant, disturbance=disturbance)
+        try:
+            episode = mpc.run(seed, plant=args.plant, disturbance=disturbance)
+        except NumericalError as error:
+            print(f"i2c-fg mpc: the episode of seed {seed} failed: {error}; nothing written", file=sys.stderr)
+            return 1
         episodes.append(episode)
         print(f"seed {seed}: cost {episode.cost:.6g}, success {episode.success}, "
               f"{1e3 * np.median(episode.step_time):.1f} ms per control step", file=sys.stderr)
     costs = [e.cost for e in episodes]
     label = f"{args.task} {args.method} {args.controller}" + (f" {args.noise} noise" if args.task == "quadcopter"
                                                                  else "")
-    plot_episode(task, episodes[0], args.out / "episode.png", title=f"{label}, seed 0")
-    if args.task == "quadcopter":
-        plot_measured_pose(episodes[0], args.out / "pose.png")
-    episode_gif(task, episodes[0], args.out / "episode.gif")
     summary = {
         "task": args.task, "method": args.method, "controller": args.controller, "plant": args.plant,
-        "noise": args.noise if args.task == "quadcopter" else None, "seeds": args.seeds,
+        "noise": args.noise, "seeds": args.seeds,
         "window": mpc.window, "sweeps": mpc.sweeps, "warm_start": mpc.warm_start,
         "prior_covariance": mpc.prior_covariance if args.method == "i2c" else None,
         "costs": costs, "success": [e.success for e in episodes], "percentiles": percentiles(costs),
@@ -665,5 +668,21 @@ def main(argv: list[str]) -> int:
         "time_per_control_step_by_seed": [float(np.median(e.step_time)) for e in episodes],
         "time_warm_start": float(np.median([e.warm_start_time for e in episodes])),
     }
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+    def keep(directory: Path) -> None:
+        (directory / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+    def fill(staging: Path) -> None:
+        plot_episode(task, episodes[0], staging / "episode.png", title=f"{label}, seed 0")
+        if args.task == "quadcopter":
+            plot_measured_pose(episodes[0], staging / "pose.png")
+        episode_gif(task, episodes[0], staging / "episode.gif")
+        keep(staging)
+
+    try:
+        names = args.out.write(fill, keep)
+    except OutputError as error:
+        print(f"i2c-fg mpc: {error}", file=sys.stderr)
+        return 1
+    print(f"wrote {', '.join(names)} to {args.out.shown}")
     return 0

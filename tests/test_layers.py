@@ -23,7 +23,7 @@ LAYERS = {
     "estep": ["estep", "baselines"],
     "em": ["em", "covariance", "converge", "multistart"],
     "edges": ["evaluate", "plant", "plotting", "mpc", "estimation", "sweep", "sweeps", "studies",
-              "cli", "__main__", "__init__"],
+              "cli", "output", "__main__", "__init__"],
 }
 ORDER = list(LAYERS)
 #: Within the problem layer, tasks are descriptions: they may not reach the solver at all.

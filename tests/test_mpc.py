@@ -213,6 +213,9 @@ def test_bad_input_is_refused_before_any_work():
     (["quadcopter", "--method", "cem"], "--method must be one of i2c, ilqr, got 'cem'"),
     (["quadcopter", "--noise", "medium"], "--noise must be one of low, high, got 'medium'"),
     (["quadcopter", "--bogus"], "unrecognized arguments: --bogus"),
+    (["cartpole", "--noise", "high"], "--noise is the quadcopter's sensor noise; cartpole is fully observed"),
+    (["quadcopter", "--out", "/proc/i2c_fg_mpc"], "--out /proc/i2c_fg_mpc is not writable: cannot create files in "
+                                                  "/proc"),  # /proc: even root cannot create files there
 ])
 def test_command_line_rejects_bad_arguments_with_one_line(argv, message, capsys):
     from i2c_fg.mpc import main
@@ -220,3 +223,22 @@ def test_command_line_rejects_bad_arguments_with_one_line(argv, message, capsys)
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
+
+
+def test_command_line_writes_its_directory_as_a_whole_and_refuses_a_used_one_without_force(tmp_path, capsys):
+    from i2c_fg.mpc import main
+
+    out = tmp_path / "run"
+    argv = ["quadcopter", "--seeds", "1", "--plant", "model", "--out", str(out)]
+    assert main(argv) == 0
+    written = ["episode.gif", "episode.png", "pose.png", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == written
+    assert f"wrote {', '.join(written)} to {out}" in capsys.readouterr().out
+    (out / "mine.txt").write_text("the user's")
+    assert main(argv) == 2  # before any work: no episode line
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--out {out} is not empty; use --force" in err
+    assert (out / "mine.txt").read_text() == "the user's"
+    assert main([*argv, "--force"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == written
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no staging directory left behind
