@@ -378,7 +378,12 @@ class MPC:
         actions = np.empty((policy.horizon, policy.dim_u))
         for j in range(policy.horizon):
             actions[j] = policy(j, x)[0]
+            if not np.all(np.isfinite(actions[j])):
+                raise NumericalError("the window's controller returned non-finite actions on its rollout", time_step=j)
             x = self.task.transition(x, actions[j][None], 0)
+            if not np.all(np.isfinite(x)):
+                raise NumericalError("the dynamics f returned non-finite values on the rollout of the window's "
+                                     "controller", time_step=j)
         return actions
 
     def plan(self, window: Window, belief: Gaussian) -> Plan:
@@ -412,7 +417,9 @@ class MPC:
         eta_t ~ N(0, Sigma_eta) on the plant's state after each step (the measurements always have their noise);
         disturbance(t) -> [dx]: added to the state after step t (None: none). The random draws of a step are
         zeta_t then eta_t from ``numpy.random.default_rng(seed)``, whatever the method: methods run on the
-        same seed see the same noise.
+        same seed see the same noise. A numerical failure of the planning raises NumericalError at the control
+        step t (``control_step``; phase "warm start" for the warm start) and its step within the window
+        (``time_step``: task time t + time_step).
         """
         seed = _checks.positive_int("seed", seed, minimum=0)
         _choice("plant", plant, PLANTS)
@@ -446,12 +453,16 @@ class MPC:
                     ys[t] = np.asarray(self.sensor.g(x[None]))[0] + zeta_root @ rng.standard_normal(self.sensor.dim_y)
                     belief = estimator.update(predicted, ys[t])
                 means[t], covs[t] = belief.mean, belief.cov
-                if window is None:
+                warming = window is None
+                try:
+                    if warming:
+                        began = time.perf_counter()
+                        window = self.start(belief)
+                        warm = time.perf_counter() - began
                     began = time.perf_counter()
-                    window = self.start(belief)
-                    warm = time.perf_counter() - began
-                began = time.perf_counter()
-                plan = self.plan(window, belief)
+                    plan = self.plan(window, belief)
+                except NumericalError as error:  # its time step is the window's: say the episode's too
+                    raise error.at_control_step(t, "warm start" if warming else None) from error
                 step_time[t] = time.perf_counter() - began
                 actions[t] = plan.action
                 eta = eta_root @ rng.standard_normal(dx)

@@ -242,3 +242,53 @@ def test_command_line_writes_its_directory_as_a_whole_and_refuses_a_used_one_wit
     assert main([*argv, "--force"]) == 0
     assert sorted(p.name for p in out.iterdir()) == written
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no staging directory left behind
+
+
+def _failing_pendulum(after_step: int, from_call: int):
+    """A fully observed pendulum (numpy model) whose f returns NaN from its ``from_call``-th call after the
+    episode's control step ``after_step`` (the disturbance hook marks the step), and the MPC keywords for it."""
+    calls = {"since": None}
+    dt = 0.05
+
+    def f(x, u):
+        omega = x[:, 1] + dt * (9.81 * np.sin(x[:, 0]) + u[:, 0] - 0.1 * x[:, 1])
+        y = np.stack([x[:, 0] + dt * omega, omega], axis=1)
+        if calls["since"] is not None:
+            calls["since"] += 1
+            if calls["since"] >= from_call:
+                y[:] = np.nan
+        return y
+
+    def mark(t):
+        if t == after_step:
+            calls["since"] = 0
+        return np.zeros(2)
+
+    dynamics = i2c.FunctionDynamics(f, 2, 1, noise_cov=1e-6 * np.eye(2))
+    cost = i2c.QuadraticCost(np.zeros(3), np.diag([10.0, 1.0, 0.1]))
+    task = i2c.Task(dynamics, cost, i2c.Gaussian(np.array([0.5, 0.0]), 1e-6 * np.eye(2)), 30, dt=dt,
+                    settings=i2c.Settings(control_prior=i2c.Gaussian(np.zeros(1), np.eye(1))))
+    return task, mark, calls
+
+
+@pytest.mark.parametrize("method, message", [
+    ("i2c", "dynamics factor: function returned non-finite values"),
+    ("ilqr", "the dynamics f returned non-finite values on the rollout of the window's controller"),
+])
+def test_a_failure_in_an_episode_names_its_control_step_and_the_step_in_the_window(method, message):
+    # after step 4's transition f is called by the plan of control step 5: once by the window task's probe of f,
+    # then once per window step (the E-step's forward sweep, or iLQR's warm-start rollout): its 5th call is
+    # window step 3
+    task, mark, _ = _failing_pendulum(after_step=4, from_call=5)
+    mpc = MPC(task, method=method, window=10, sweeps=1, warm_start=2, observation="full")
+    with pytest.raises(i2c.NumericalError) as info:
+        mpc.run(seed=0, noise=False, disturbance=mark)
+    assert (info.value.control_step, info.value.time_step) == (5, 3)
+    assert str(info.value) == f"{message} (MPC control step 5, window step 3)"
+
+
+def test_a_failure_in_the_warm_start_says_so():
+    task, _, calls = _failing_pendulum(after_step=-1, from_call=2)
+    calls["since"] = 0  # NaN from the first call after the window task's probe
+    with pytest.raises(i2c.NumericalError, match=r"\(MPC control step 0, warm start, window step 0\)$"):
+        MPC(task, window=10, sweeps=1, warm_start=2, observation="full").run(seed=0)
