@@ -337,9 +337,10 @@ class I2C:
         ``max_time`` (s) bounds the whole fit: no iteration starts after it. ``progress`` prints one line
         per iteration to stderr; ``callback(i, posterior, alpha)`` is called after each (i counts from 1).
         A RuntimeWarning says when the final planned cost and the rollout cost differ by more than
-        PLAN_ROLLOUT_FACTOR: with process noise and a large alpha the stochastic posterior is risk seeking
-        (the risk-sensitive recursion P~ = (P^-1 + alpha Sigma_eta)^-1 discounts the cost of noise), and its
-        plan is then no estimate of what the policy achieves.
+        PLAN_ROLLOUT_FACTOR, and why: the fit was cut off by ``max_time`` before its plan settled, or (otherwise)
+        with process noise and a large alpha the stochastic posterior is risk seeking (the risk-sensitive
+        recursion P~ = (P^-1 + alpha Sigma_eta)^-1 discounts the cost of noise), and its plan is then no
+        estimate of what the policy achieves.
 
         Raises NumericalError naming the (1-based) iteration, its phase and the time step when a covariance
         loses definiteness, a value becomes non-finite or the user's functions fail numerically; its
@@ -363,16 +364,16 @@ class I2C:
             max_time = _checks.positive_float("max_time", max_time)
         total = iterations + refine + (1 if polish else 0)
         if self.starts is None:
-            result = drive(self._phases(_Run(self, progress, callback, max_time, total), iterations, refine, polish,
-                                        tol))
+            states = [_Run(self, progress, callback, max_time, total)]
+            result = drive(self._phases(states[0], iterations, refine, polish, tol))
         else:
-            started, B, runs = time.perf_counter(), len(self.starts), []
+            started, B, states, runs = time.perf_counter(), len(self.starts), [], []
             for b, prior in enumerate(self.starts):
                 start = self._start(prior)
-                run = _Run(start, progress, callback, max_time, total, started, f"start {b}/{B}  ")
-                runs.append(start._phases(run, iterations, refine, polish, tol))
+                states.append(_Run(start, progress, callback, max_time, total, started, f"start {b}/{B}  "))
+                runs.append(start._phases(states[-1], iterations, refine, polish, tol))
             result = fit_starts(runs, self.starts, self.batched, progress)
-        _warn_if_plan_disagrees(result)
+        _warn_if_plan_disagrees(result, any(state.cut_off for state in states))
         return result
 
     def _phases(self, run: _Run, iterations: int, refine: int, polish: int, tol: float | None):
@@ -440,6 +441,7 @@ class _Run:
         self.ahead = None  # (prior, alpha, graph, E-step answer) computed ahead for the next iteration
         self._latest = self._best = None  # (I2CResult without its history, the number of records it has)
         self.covariance = self.task.terminal_distribution is not None
+        self.cut_off = False  # max_time stopped the fit
 
     @property
     def result(self) -> I2CResult | None:
@@ -459,7 +461,10 @@ class _Run:
         return result._replace(history=History(*columns, phase=np.array(self.phases[:n])))
 
     def out_of_time(self) -> bool:
-        return self.max_time is not None and time.perf_counter() - self.started > self.max_time
+        """Whether ``max_time`` is spent (then ``cut_off`` is set: the fit stops short of its plan)."""
+        if self.max_time is not None and time.perf_counter() - self.started > self.max_time:
+            self.cut_off = True
+        return self.cut_off
 
     def last_rollout(self) -> float:
         return self.records[-1][6] if self.records else float("inf")
@@ -570,16 +575,23 @@ def _rollout_cost(task: Task, policy) -> float:
     return cost if np.isfinite(cost) else float("inf")
 
 
-def _warn_if_plan_disagrees(result) -> None:
+def _warn_if_plan_disagrees(result, cut_off: bool) -> None:
+    """Warn when the final planned and rollout costs differ by more than PLAN_ROLLOUT_FACTOR, saying why: a fit
+    that max_time cut off (``cut_off``) stopped before its plan settled; otherwise the usual cause is a risk
+    seeking stochastic posterior."""
     if result is None:
         return
     planned, achieved = result.posterior.total_cost, result.history.rollout_cost[-1]
     if planned > 0 and achieved > 0 and max(planned / achieved, achieved / planned) > PLAN_ROLLOUT_FACTOR:
+        if cut_off:
+            why = (f"max_time cut the fit off after {result.history.iterations} iterations, before the plan "
+                   "settled (give it more time)")
+        else:
+            why = ("with process noise and a large alpha the stochastic posterior is risk seeking; plan "
+                   "certainty-equivalent with stochastic=False, or lower alpha")
         warnings.warn(f"the planned cost {planned:.4g} and the noise-free rollout cost {achieved:.4g} of the "
                       f"policy differ by more than {PLAN_ROLLOUT_FACTOR:g}x: the plan is no estimate of what the "
-                      "policy achieves (with process noise and a large alpha the stochastic posterior is risk "
-                      "seeking; plan certainty-equivalent with stochastic=False, or lower alpha)",
-                      RuntimeWarning, stacklevel=3)
+                      f"policy achieves ({why})", RuntimeWarning, stacklevel=3)
 
 
 def _located(error: Exception, iteration: int, best, phase: str | None = None) -> NumericalError:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -251,3 +253,21 @@ def test_each_iteration_calls_f_once_per_step_and_records_its_own_controllers_ro
     assert n == 6 + refine and calls["n"] == (n + 1) * task.horizon
     independent = [rollout_cost(base, policy) for policy in policies]  # the numba model, rolled out on its own
     np.testing.assert_allclose(result.history.rollout_cost, independent, rtol=1e-12)
+
+
+def test_a_fit_cut_off_by_max_time_blames_the_cut_when_its_plan_and_rollout_disagree():
+    """The double cart-pole's fourth iteration plans 92.4 against a rollout that overflows (inf): a fit cut off
+    there has a plan unlike its rollout because it stopped, not because its posterior is risk seeking."""
+    task = i2c.tasks.make("double_cartpole")
+    i2c.I2C(task).fit(iterations=1, polish=0)  # compiled before the clock matters
+
+    def stall(i, posterior, alpha):
+        if i == 4:
+            time.sleep(1.5)
+
+    with pytest.warns(RuntimeWarning, match="differ by more than") as caught:
+        result = i2c.I2C(task).fit(max_time=1.0, callback=stall)
+    assert result.history.iterations == 4
+    message = str(caught[0].message)
+    assert "max_time cut the fit off after 4 iterations, before the plan settled" in message
+    assert "risk seeking" not in message
