@@ -84,8 +84,9 @@ def _parser() -> argparse.ArgumentParser:
                        "controller, alpha held fixed (default: the task's, 0 for most)")
     solve.add_argument("--polish", type=int, default=None, help="Gauss-Newton iterations about the rollout after "
                        "EM and refine, then one E-step (default: the task's; 0 turns the phase off)")
-    solve.add_argument("--tol", type=float, default=None, help="stop the first phase early when the expected "
-                       "cost changes by less than this relative amount (default: run every iteration)")
+    solve.add_argument("--tol", type=float, default=None, help="stop the first phase early when the noise-free "
+                       "rollout cost of the posterior controller changes by less than this relative amount "
+                       "(default: run every iteration)")
     solve.add_argument("--max-time", type=float, default=None, help="wall-time budget of the solve in seconds "
                        "(default: none)")
     solve.add_argument("--horizon", type=int, default=None, help="time steps (default: the task's)")

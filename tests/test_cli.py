@@ -331,7 +331,8 @@ def test_version_module_entry_point_and_help_texts(capsys):
     version = subprocess.run([sys.executable, "-m", "i2c_fg", "--version"], capture_output=True, text=True, env=ENV)
     assert version.returncode == 0 and version.stdout.strip() == f"i2c-fg {i2c.__version__}"
     for command, expected in ((["solve"], ["--refine", "--tol", "--max-time", "--force",
-                                             "same points and weights as cubature"]),
+                                             "same points and weights as cubature",
+                                             "when the noise-free rollout cost of the posterior controller changes"]),
                               (["study"], ["moment accuracy", "(default: out/inference_study)"])):
         with pytest.raises(SystemExit) as exit_:
             main([*command, "--help"])
