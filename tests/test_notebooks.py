@@ -143,6 +143,14 @@ def test_swing_up(monkeypatch):
         assert costs[-1] < 0.7 * costs[0], name
 
 
+def test_the_swing_up_intro_names_every_phase_the_tasks_run_by_default():
+    intro = nbformat.read(DIRECTORY / "02_swing_up.ipynb", as_version=4).cells[0].source
+    for name in ("cartpole", "double_cartpole"):
+        settings = i2c.tasks.make(name).settings
+        for phase, iterations in (("refine", settings.refine), ("polish", settings.polish)):
+            assert not iterations or phase in intro, (name, phase)
+
+
 def test_inference_study(monkeypatch):
     numbers = run_notebook("03_inference_study", monkeypatch)
     m, P = paper_example_belief()
