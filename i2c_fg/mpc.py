@@ -197,11 +197,12 @@ def _choice(name: str, value, options: tuple[str, ...]) -> str:
 class MPC:
     """Receding-horizon control of ``task`` with ``method`` "i2c" or "ilqr" (module docstring).
 
-    Arguments left None come from :data:`DEFAULTS` (window, sweeps, warm_start) and ``task.settings``
-    (inference, alpha, control_prior). controller: "feedback" or "open_loop"; window: H (1..T); sweeps: n >= 1
-    per control step; warm_start: W >= 0 iterations at the start; observation: "partial" (filter over
-    ``sensor``, default ``task.measurement``) or "full" (the belief is N(x_t, state_cov), state_cov default
-    ``task.x0.cov``); applied: "conditional" (K_0 m + k_0) or "smoothed" (mu_u,0); stochastic: plan with
+    window, sweeps and warm_start left None come from :data:`DEFAULTS` for the tasks it holds (the quadcopter,
+    the cart-pole) and must be given for any other task (ValueError otherwise); inference, alpha and
+    control_prior left None come from ``task.settings``. controller: "feedback" or "open_loop"; window: H
+    (1..T); sweeps: n >= 1 per control step; warm_start: W >= 0 iterations at the start; observation: "partial"
+    (filter over ``sensor``, default ``task.measurement``) or "full" (the belief is N(x_t, state_cov), state_cov
+    default ``task.x0.cov``); applied: "conditional" (K_0 m + k_0) or "smoothed" (mu_u,0); stochastic: plan with
     Sigma_eta; filter_backend: the filter's moment matching (default: ``inference``); prior_covariance:
     "posterior" or "task", the covariance the prior update keeps (module docstring; default from
     :data:`DEFAULTS`, else "posterior"); ilqr_cost_scale: the factor on iLQR's weights; ilqr_options: more

@@ -207,6 +207,16 @@ def test_bad_input_is_refused_before_any_work():
         MPC(i2c.tasks.make("cartpole"), window=10, sweeps=1, warm_start=1)
 
 
+def test_a_user_task_must_give_the_window_sweeps_and_warm_start_as_the_docstring_says():
+    task, _, _ = _failing_pendulum(after_step=-1, from_call=1)
+    assert "must be given for any other task" in " ".join(MPC.__doc__.split())
+    for missing in ("window", "sweeps", "warm_start"):
+        given = {"window": 10, "sweeps": 1, "warm_start": 2}
+        del given[missing]
+        with pytest.raises(ValueError, match=f"{missing} must be given for task 'task' \\(no MPC defaults for it\\)"):
+            MPC(task, observation="full", **given)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["pendulum"], "task must be one of cartpole, quadcopter, got 'pendulum'"),
     (["quadcopter", "--seeds", "0"], "--seeds must be an integer >= 1, got 0"),
