@@ -34,8 +34,8 @@ def vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
     """A finite 1-D array, of length ``size`` when given."""
     array = as_float_array(name, value)
     if array.ndim != 1 or (size is not None and array.shape[0] != size):
-        expected = f"[{size}]" if size is not None else "a 1-D array"
-        raise ValueError(f"{name} must have shape {expected}, got shape {list(array.shape)}")
+        expected = f"have shape [{size}]" if size is not None else "be a 1-D array"
+        raise ValueError(f"{name} must {expected}, got shape {list(array.shape)}")
     return array
 
 

@@ -377,9 +377,9 @@ class Task:
         if self.x0.dim != dx:
             raise ValueError(f"x0 must have dimension {dx} (the dynamics' dim_x), got {self.x0.dim}")
         _checks.symmetric_psd("x0 cov", self.x0.cov, definite=True)
-        for owner, implied in (("dynamics", self.dynamics.horizon), ("cost", self.cost.horizon)):
+        for owner, implied in (("dynamics'", self.dynamics.horizon), ("cost's", self.cost.horizon)):
             if implied is not None and implied != T:
-                raise ValueError(f"the {owner}' time-varying arrays have {implied} steps, expected horizon={T}")
+                raise ValueError(f"the {owner} time-varying arrays have {implied} steps, expected horizon={T}")
         if self.measurement is not None:
             if not isinstance(self.measurement, MeasurementModel):
                 raise ValueError(f"measurement must be an i2c_fg.MeasurementModel, got "

@@ -25,7 +25,7 @@ def test_valid_task_builds():
 @pytest.mark.parametrize("bad, match", [
     (lambda: i2c.Gaussian(np.zeros(2), np.eye(3)), r"Gaussian cov must have shape \[2, 2\].*got shape \[3, 3\]"),
     (lambda: i2c.Gaussian(np.zeros((2, 1)), np.eye(2)),
-     r"Gaussian mean must have shape a 1-D array, got shape \[2, 1\]"),
+     r"Gaussian mean must be a 1-D array, got shape \[2, 1\]"),
     (lambda: i2c.LinearDynamics(np.ones((2, 3)), B), r"A must have shape \[dx, dx\].*got shape \[2, 3\]"),
     (lambda: i2c.LinearDynamics(A, np.ones((3, 1))), r"B must have shape \[2, du\].*got shape \[3, 1\]"),
     (lambda: i2c.LinearDynamics(A, B, c=np.ones(3)), r"c must have shape \[2\] or \[T, 2\], got shape \[3\]"),
@@ -50,8 +50,10 @@ def test_shape_errors(bad, match):
 
 
 def test_time_varying_arrays_must_match_the_horizon():
-    with pytest.raises(ValueError, match=r"time-varying arrays have 4 steps, expected horizon=5"):
+    with pytest.raises(ValueError, match=r"the dynamics' time-varying arrays have 4 steps, expected horizon=5"):
         _task(dynamics=i2c.LinearDynamics(np.stack([A] * 4), B))
+    with pytest.raises(ValueError, match=r"the cost's time-varying arrays have 4 steps, expected horizon=5"):
+        _task(cost=i2c.QuadraticCost(np.zeros((4, 3)), np.eye(3)))
     with pytest.raises(ValueError, match=r"disagree on the horizon: leading axes \[3, 4\]"):
         i2c.LinearDynamics(np.stack([A] * 4), np.stack([B] * 3))
 
