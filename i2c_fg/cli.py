@@ -451,11 +451,13 @@ def _description(name: str) -> str:
 
 
 def list_tasks() -> None:
-    for name in task_registry.names():
+    names = task_registry.names()
+    width = max(len(name) for name in names)  # the descriptions start in one column
+    for name in names:
         task = task_registry.make(name)
         where = "PyBullet plant" if task.params is not None else "model"
         step = "discrete time" if task.dt == 1.0 else f"dt={task.dt:g} s"  # Task: dt = 1.0 for discrete time
-        print(f"{name:16s} {_description(name)}; dx={task.dim_x} du={task.dim_u} T={task.horizon} {step}, "
+        print(f"{name:{width}s}  {_description(name)}; dx={task.dim_x} du={task.dim_u} T={task.horizon} {step}, "
               f"rollouts on the {where}")
 
 

@@ -354,6 +354,9 @@ def test_tasks_lists_the_registry_with_one_line_each():
     lines = proc.stdout.strip().splitlines()
     assert proc.returncode == 0 and [line.split()[0] for line in lines] == i2c.tasks.names()
     assert "Pendulum swing-up" in proc.stdout and "rollouts on the PyBullet plant" in proc.stdout
+    # the descriptions start in one column, past the longest name
+    starts = {len(line) - len(line[len(line.split()[0]):].lstrip()) for line in lines}
+    assert len(starts) == 1 and starts.pop() > max(len(name) for name in i2c.tasks.names())
 
 
 def test_solve_with_a_baseline_method_writes_the_same_outputs(tmp_path):
