@@ -177,7 +177,7 @@ def solve(args) -> dict:
         raise OutputError(f"the solve failed: {error}") from None
 
     x, u = _rollout(task, result.policy)
-    phases = _phases(result.history, refine)
+    phases = _phases(result)
     summary = _summary(task, solver, result, x, u, args, make_args, iterations, refine, phases)
     lqr = None
     try:
@@ -297,11 +297,20 @@ def _plan(task, solver, iterations: int, refine: int, tol: float | None, max_tim
     return plan
 
 
-def _phases(history, refine: int) -> dict:
-    """Iterations and wall time per phase ("em", "refine", "polish"), from the history's phase column."""
-    return {name: {"iterations": int(np.sum(history.phase == name)),
-                   "wall_time_s": float(history.time[history.phase == name].sum())}
-            for name in ("em", "refine", "polish")}
+def _phases(result) -> dict:
+    """Iterations and wall time per phase: "em" and "refine" from the history's phase column; "polish" what it
+    ran (``result.polish``): its Gauss-Newton iterations, whether they converged, whether the polished
+    controller was kept (then the history's last entry is its E-step, and the wall time that entry's)."""
+    history = result.history
+    phases = {name: {"iterations": int(np.sum(history.phase == name)),
+                     "wall_time_s": float(history.time[history.phase == name].sum())} for name in ("em", "refine")}
+    polished, kept = result.polish, bool(np.any(history.phase == "polish"))
+    phases["polish"] = {"iterations": 0 if polished is None else int(polished.iterations),
+                        "converged": None if polished is None else bool(polished.converged),
+                        "kept": kept,
+                        "wall_time_s": (float(history.time[history.phase == "polish"].sum()) if kept
+                                        else 0.0 if polished is None else float(polished.time))}
+    return phases
 
 
 def _rollout(task, policy) -> tuple[np.ndarray, np.ndarray]:
@@ -372,9 +381,11 @@ def _summary(task, solver, result, x, u, args, make_args, iterations, refine, ph
 def _print_summary(summary: dict) -> None:
     phases = summary["phases"]
     refine = phases["refine"]["iterations"]
-    polished = phases["polish"]["iterations"]
+    polish = phases["polish"]
+    polished = (f" + polish ({polish['iterations']} Gauss-Newton iterations, "
+                f"{'kept' if polish['kept'] else 'not kept: no lower rollout cost'})") if polish["iterations"] else ""
     print(f"task {summary['task']}: {phases['em']['iterations']} EM iterations"
-          + (f" + {refine} refining" if refine else "") + (" + Gauss-Newton polish" if polished else "")
+          + (f" + {refine} refining" if refine else "") + polished
           + f", {1e3 * summary['time_per_iteration_s']:.2f} ms per iteration, final alpha {summary['alpha']:.4g}")
     where = "the PyBullet plant" if summary["rollout_on"] == "pybullet" else "the model"
     print(f"  planned expected cost {summary['planned_expected_cost']:.6g}, "
@@ -392,11 +403,13 @@ def _print_summary(summary: dict) -> None:
 
 
 def _arrays(result, x, u) -> dict:
-    post, hist = result.posterior, result.history
+    """result.npz: the posterior, the policy, the rollout and every column of the history (alpha, cost,
+    log_likelihood, time, beta, terminal_kl, rollout_cost, phase), under the history's own names."""
+    post = result.posterior
+    history = {name: column for name, column in result.history._asdict().items() if column is not None}
     return dict(mean=post.mean, cov=post.cov, terminal_mean=post.terminal.mean, terminal_cov=post.terminal.cov,
                 expected_cost=post.expected_cost, K=result.policy.K, k=result.policy.k,
-                policy_cov=result.policy.cov, rollout_x=x, rollout_u=u, alpha=hist.alpha, cost=hist.cost,
-                log_likelihood=hist.log_likelihood, time=hist.time)
+                policy_cov=result.policy.cov, rollout_x=x, rollout_u=u, **history)
 
 
 def _force_note(task) -> str | None:

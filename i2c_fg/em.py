@@ -43,8 +43,8 @@ import gtsam
 import numpy as np
 
 from . import _checks
+from .converge import Polished, rollout_cost
 from .converge import polish as polish_plan
-from .converge import rollout_cost
 from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_kl
 from .estep import SMOOTHERS, Posterior, prior_marginals
 from .gaussian import Gaussian, NumericalError, fit_location
@@ -223,7 +223,10 @@ class I2CResult(NamedTuple):
     prior: the control prior the next E-step would use; graph: the graph of the last E-step
     (with the prior and alpha it used; for covariance control the graph without the terminal distribution,
     which its E-step sets as x_T's marginal); linearization: that E-step's linear forms; starts: every
-    start of a multi-start fit (``I2C(task, starts=...)``; this result is the best of them), else None."""
+    start of a multi-start fit (``I2C(task, starts=...)``; this result is the best of them), else None;
+    polish: what the polish phase ran (a :class:`~i2c_fg.converge.Polished`: its Gauss-Newton iterations,
+    convergence, cost and wall time), None when it did not run; its E-step is the history's last entry (phase
+    "polish") when the polished controller was kept."""
 
     policy: LinearGaussianPolicy
     posterior: Posterior
@@ -233,6 +236,7 @@ class I2CResult(NamedTuple):
     graph: ControlGraph
     linearization: Linearization
     starts: Starts | None = None
+    polish: Polished | None = None
 
     def factor_graph(self) -> gtsam.GaussianFactorGraph:
         """The ``gtsam.GaussianFactorGraph`` of the last E-step: GTSAM's ``optimize()`` and ``Marginals`` on it
@@ -440,6 +444,7 @@ class _Run:
         self.graph = solver.graph
         self.ahead = None  # (prior, alpha, graph, E-step answer) computed ahead for the next iteration
         self._latest = self._best = None  # (I2CResult without its history, the number of records it has)
+        self.polished: Polished | None = None  # the polish phase's Gauss-Newton run
         self.covariance = self.task.terminal_distribution is not None
         self.cut_off = False  # max_time stopped the fit
 
@@ -458,7 +463,7 @@ class _Run:
             return None
         result, n = kept
         columns = np.array(self.records[:n], dtype=np.float64).T
-        return result._replace(history=History(*columns, phase=np.array(self.phases[:n])))
+        return result._replace(history=History(*columns, phase=np.array(self.phases[:n])), polish=self.polished)
 
     def out_of_time(self) -> bool:
         """Whether ``max_time`` is spent (then ``cut_off`` is set: the fit stops short of its plan)."""
@@ -524,7 +529,7 @@ class _Run:
         solver, i = self.solver, len(self.records) + 1
         start = time.perf_counter()
         try:
-            polished = polish_plan(self.task, self.result.policy, iterations=iterations)
+            polished = self.polished = polish_plan(self.task, self.result.policy, iterations=iterations)
             if not polished.cost < self.last_rollout():
                 return
             graph = self.graph.with_prior(polished.prior, alpha)

@@ -65,6 +65,22 @@ def test_solve_linear_writes_every_output_and_summary_matches(tmp_path, capsys):
     assert summary["task_parameters"]["horizon"] == 60 and summary["task_parameters"]["plant"] is None
     assert summary["phases"]["em"]["iterations"] == 5 and summary["phases"]["refine"]["iterations"] == 0
     assert summary["phases"]["em"]["wall_time_s"] == pytest.approx(arrays["time"].sum(), rel=1e-12)
+    # every column of the history, under its own name
+    assert set(i2c.em.History._fields) <= set(arrays.files)
+    assert arrays["phase"].tolist() == ["em"] * 5 and arrays["rollout_cost"].shape == (5,)
+    assert np.isnan(arrays["beta"]).all() and np.isnan(arrays["terminal_kl"]).all()  # no terminal distribution
+
+
+def test_the_summary_reports_what_the_polish_ran(tmp_path, capsys):
+    out = tmp_path / "pendulum"
+    assert main(["solve", "pendulum", "--quiet", "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
+    polish = json.loads((out / "summary.json").read_text())["phases"]["polish"]
+    direct = i2c.I2C(i2c.tasks.make("pendulum")).fit()
+    assert direct.polish.iterations > 1 and direct.history.phase[-1] == "polish"  # measured: 67 iterations, kept
+    assert (polish["iterations"], polish["converged"], polish["kept"]) == (direct.polish.iterations,
+                                                                           direct.polish.converged, True)
+    assert f"+ polish ({direct.polish.iterations} Gauss-Newton iterations, kept)" in stdout
 
 
 def test_cartpole_writes_a_real_time_gif_and_a_refine_phase(tmp_path, capsys):
