@@ -28,12 +28,8 @@ import dataclasses
 import importlib
 import json
 import math
-import os
-import secrets
-import shutil
 import signal
 import sys
-import tempfile
 import threading
 from pathlib import Path
 
@@ -49,120 +45,13 @@ from .gaussian import NumericalError
 from .inference import MonteCarlo
 from .inference import names as backend_names
 from .lqr import task_lqr
+from .output import OutputDir, OutputError, UsageError
 from .plant import make_plant
 from .rollout import rollout
 
 #: Interrupted by the user (SIGINT): the shell's 128 + 2.
 EXIT_INTERRUPTED = 130
 SOLVE_OUTPUTS = "trajectory.png, history.png, gains.png, rollout.gif (tasks with a plant), result.npz, summary.json"
-
-
-class UsageError(Exception):
-    """A bad command-line argument (reported in one line, exit status 2)."""
-
-
-class OutputError(Exception):
-    """Writing the outputs failed after the work was done (one line, exit status 1)."""
-
-
-# ---- output directories: probed up front, staged, replaced as a whole -------------------------------------------
-
-class OutputDir:
-    """The target of ``--out``: checked before any work, then filled through a staging directory.
-
-    The staging directory is created in the target's nearest existing ancestor (so the
-    final rename stays on one file system) and renamed onto the target when every
-    file is written; the swap runs with SIGINT blocked, so an interrupt lands before
-    it (nothing changed) or after it (everything written).
-    """
-
-    def __init__(self, raw: str, force: bool) -> None:
-        if raw.strip() == "":
-            raise UsageError("--out must name a directory, got an empty string")
-        self.target = Path(raw).expanduser().absolute()
-        self.shown = raw
-        cwd = Path.cwd().resolve()
-        resolved = self.target.resolve()
-        if resolved == cwd or resolved in cwd.parents:
-            raise UsageError(f"--out {raw} is the current directory or one of its parents; name a new directory")
-        if self.target.exists() and not self.target.is_dir():
-            raise UsageError(f"--out {raw} exists and is not a directory")
-        if self.target.is_dir() and any(self.target.iterdir()) and not force:
-            raise UsageError(f"--out {raw} is not empty; use --force to replace it as a whole")
-        self.ancestor = self.target.parent
-        while not self.ancestor.exists():
-            self.ancestor = self.ancestor.parent
-        if not self.ancestor.is_dir():
-            raise UsageError(f"--out {raw} cannot be created: {self.ancestor} is not a directory")
-        probe = self._fresh(".i2c-fg-probe-")
-        try:
-            probe.mkdir()
-            (probe / "probe").write_bytes(b"")
-            (probe / "probe").unlink()
-            probe.rmdir()
-        except OSError as error:
-            shutil.rmtree(probe, ignore_errors=True)
-            raise UsageError(f"--out {raw} is not writable: cannot create files in {self.ancestor} "
-                             f"({error.strerror or error})") from None
-
-    def _fresh(self, prefix: str) -> Path:
-        return self.ancestor / f"{prefix}{self.target.name}-{secrets.token_hex(4)}"
-
-    def stage(self) -> Path:
-        """A new empty staging directory (mode from the umask, like any new directory)."""
-        staging = self._fresh(".i2c-fg-staging-")
-        staging.mkdir()
-        return staging
-
-    def commit(self, staging: Path) -> list[str]:
-        """Replace the target by ``staging``; return the names written."""
-        names = sorted(p.name for p in staging.iterdir())
-        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        try:
-            self.target.parent.mkdir(parents=True, exist_ok=True)
-            if self.target.exists():
-                old = self._fresh(".i2c-fg-replaced-")
-                os.rename(self.target, old)
-                try:
-                    os.rename(staging, self.target)
-                except OSError:
-                    os.rename(old, self.target)
-                    raise
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(staging, self.target)
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-        return names
-
-    def write(self, fill, keep=None) -> list[str]:
-        """Stage, ``fill(staging)``, commit. On failure the staging directory is removed; an OSError
-        becomes an OutputError that says where ``keep(directory)`` (if given) saved the essentials."""
-        staging = None
-        try:
-            staging = self.stage()
-            fill(staging)
-            names = self.commit(staging)
-            staging = None
-            return names
-        except OSError as error:
-            reason = f"could not write --out {self.shown} ({error.strerror or error})"
-            raise OutputError(f"{reason}; {_keep(keep)}") from None
-        finally:
-            if staging is not None:
-                shutil.rmtree(staging, ignore_errors=True)
-
-
-def _keep(keep) -> str:
-    """Save the essentials through ``keep(directory)`` in a new temporary directory; say where."""
-    if keep is None:
-        return "nothing was written"
-    try:
-        kept = Path(tempfile.mkdtemp(prefix="i2c-fg-result-"))
-        keep(kept)
-    except OSError as error:
-        return f"the result could not be kept either ({error.strerror or error})"
-    return f"the result ({', '.join(sorted(p.name for p in kept.iterdir()))}) is kept in {kept}"
 
 
 # ---- arguments ----------------------------------------------------------------------------------------------------
@@ -195,8 +84,9 @@ def _parser() -> argparse.ArgumentParser:
                        "controller, alpha held fixed (default: the task's, 0 for most)")
     solve.add_argument("--polish", type=int, default=None, help="Gauss-Newton iterations about the rollout after "
                        "EM and refine, then one E-step (default: the task's; 0 turns the phase off)")
-    solve.add_argument("--tol", type=float, default=None, help="stop the first phase early when the expected "
-                       "cost changes by less than this relative amount (default: run every iteration)")
+    solve.add_argument("--tol", type=float, default=None, help="stop the first phase early when the noise-free "
+                       "rollout cost of the posterior controller changes by less than this relative amount "
+                       "(default: run every iteration)")
     solve.add_argument("--max-time", type=float, default=None, help="wall-time budget of the solve in seconds "
                        "(default: none)")
     solve.add_argument("--horizon", type=int, default=None, help="time steps (default: the task's)")
@@ -287,7 +177,7 @@ def solve(args) -> dict:
         raise OutputError(f"the solve failed: {error}") from None
 
     x, u = _rollout(task, result.policy)
-    phases = _phases(result.history, refine)
+    phases = _phases(result)
     summary = _summary(task, solver, result, x, u, args, make_args, iterations, refine, phases)
     lqr = None
     try:
@@ -407,11 +297,20 @@ def _plan(task, solver, iterations: int, refine: int, tol: float | None, max_tim
     return plan
 
 
-def _phases(history, refine: int) -> dict:
-    """Iterations and wall time per phase ("em", "refine", "polish"), from the history's phase column."""
-    return {name: {"iterations": int(np.sum(history.phase == name)),
-                   "wall_time_s": float(history.time[history.phase == name].sum())}
-            for name in ("em", "refine", "polish")}
+def _phases(result) -> dict:
+    """Iterations and wall time per phase: "em" and "refine" from the history's phase column; "polish" what it
+    ran (``result.polish``): its Gauss-Newton iterations, whether they converged, whether the polished
+    controller was kept (then the history's last entry is its E-step, and the wall time that entry's)."""
+    history = result.history
+    phases = {name: {"iterations": int(np.sum(history.phase == name)),
+                     "wall_time_s": float(history.time[history.phase == name].sum())} for name in ("em", "refine")}
+    polished, kept = result.polish, bool(np.any(history.phase == "polish"))
+    phases["polish"] = {"iterations": 0 if polished is None else int(polished.iterations),
+                        "converged": None if polished is None else bool(polished.converged),
+                        "kept": kept,
+                        "wall_time_s": (float(history.time[history.phase == "polish"].sum()) if kept
+                                        else 0.0 if polished is None else float(polished.time))}
+    return phases
 
 
 def _rollout(task, policy) -> tuple[np.ndarray, np.ndarray]:
@@ -482,9 +381,11 @@ def _summary(task, solver, result, x, u, args, make_args, iterations, refine, ph
 def _print_summary(summary: dict) -> None:
     phases = summary["phases"]
     refine = phases["refine"]["iterations"]
-    polished = phases["polish"]["iterations"]
+    polish = phases["polish"]
+    polished = (f" + polish ({polish['iterations']} Gauss-Newton iterations, "
+                f"{'kept' if polish['kept'] else 'not kept: no lower rollout cost'})") if polish["iterations"] else ""
     print(f"task {summary['task']}: {phases['em']['iterations']} EM iterations"
-          + (f" + {refine} refining" if refine else "") + (" + Gauss-Newton polish" if polished else "")
+          + (f" + {refine} refining" if refine else "") + polished
           + f", {1e3 * summary['time_per_iteration_s']:.2f} ms per iteration, final alpha {summary['alpha']:.4g}")
     where = "the PyBullet plant" if summary["rollout_on"] == "pybullet" else "the model"
     print(f"  planned expected cost {summary['planned_expected_cost']:.6g}, "
@@ -502,11 +403,13 @@ def _print_summary(summary: dict) -> None:
 
 
 def _arrays(result, x, u) -> dict:
-    post, hist = result.posterior, result.history
+    """result.npz: the posterior, the policy, the rollout and every column of the history (alpha, cost,
+    log_likelihood, time, beta, terminal_kl, rollout_cost, phase), under the history's own names."""
+    post = result.posterior
+    history = {name: column for name, column in result.history._asdict().items() if column is not None}
     return dict(mean=post.mean, cov=post.cov, terminal_mean=post.terminal.mean, terminal_cov=post.terminal.cov,
                 expected_cost=post.expected_cost, K=result.policy.K, k=result.policy.k,
-                policy_cov=result.policy.cov, rollout_x=x, rollout_u=u, alpha=hist.alpha, cost=hist.cost,
-                log_likelihood=hist.log_likelihood, time=hist.time)
+                policy_cov=result.policy.cov, rollout_x=x, rollout_u=u, **history)
 
 
 def _force_note(task) -> str | None:
@@ -561,11 +464,13 @@ def _description(name: str) -> str:
 
 
 def list_tasks() -> None:
-    for name in task_registry.names():
+    names = task_registry.names()
+    width = max(len(name) for name in names)  # the descriptions start in one column
+    for name in names:
         task = task_registry.make(name)
         where = "PyBullet plant" if task.params is not None else "model"
         step = "discrete time" if task.dt == 1.0 else f"dt={task.dt:g} s"  # Task: dt = 1.0 for discrete time
-        print(f"{name:16s} {_description(name)}; dx={task.dim_x} du={task.dim_u} T={task.horizon} {step}, "
+        print(f"{name:{width}s}  {_description(name)}; dx={task.dim_x} du={task.dim_u} T={task.horizon} {step}, "
               f"rollouts on the {where}")
 
 

@@ -43,11 +43,11 @@ import gtsam
 import numpy as np
 
 from . import _checks
+from .converge import Polished, rollout_cost
 from .converge import polish as polish_plan
-from .converge import rollout_cost
 from .covariance import BetaSchedule, FixedBeta, HarmonicBeta, terminal_kl
 from .estep import SMOOTHERS, Posterior, prior_marginals
-from .gaussian import Gaussian, NumericalError
+from .gaussian import Gaussian, NumericalError, fit_location
 from .graph import ControlGraph, Linearization
 from .inference import resolve
 from .multistart import EStepRequest, FusedRequest, RolloutRequest, Starts, drive, fit_starts, start_priors
@@ -223,7 +223,10 @@ class I2CResult(NamedTuple):
     prior: the control prior the next E-step would use; graph: the graph of the last E-step
     (with the prior and alpha it used; for covariance control the graph without the terminal distribution,
     which its E-step sets as x_T's marginal); linearization: that E-step's linear forms; starts: every
-    start of a multi-start fit (``I2C(task, starts=...)``; this result is the best of them), else None."""
+    start of a multi-start fit (``I2C(task, starts=...)``; this result is the best of them), else None;
+    polish: what the polish phase ran (a :class:`~i2c_fg.converge.Polished`: its Gauss-Newton iterations,
+    convergence, cost and wall time), None when it did not run; its E-step is the history's last entry (phase
+    "polish") when the polished controller was kept."""
 
     policy: LinearGaussianPolicy
     posterior: Posterior
@@ -233,6 +236,7 @@ class I2CResult(NamedTuple):
     graph: ControlGraph
     linearization: Linearization
     starts: Starts | None = None
+    polish: Polished | None = None
 
     def factor_graph(self) -> gtsam.GaussianFactorGraph:
         """The ``gtsam.GaussianFactorGraph`` of the last E-step: GTSAM's ``optimize()`` and ``Marginals`` on it
@@ -337,13 +341,16 @@ class I2C:
         ``max_time`` (s) bounds the whole fit: no iteration starts after it. ``progress`` prints one line
         per iteration to stderr; ``callback(i, posterior, alpha)`` is called after each (i counts from 1).
         A RuntimeWarning says when the final planned cost and the rollout cost differ by more than
-        PLAN_ROLLOUT_FACTOR: with process noise and a large alpha the stochastic posterior is risk seeking
-        (the risk-sensitive recursion P~ = (P^-1 + alpha Sigma_eta)^-1 discounts the cost of noise), and its
-        plan is then no estimate of what the policy achieves.
+        PLAN_ROLLOUT_FACTOR, and why: the fit was cut off by ``max_time`` before its plan settled, or (otherwise)
+        with process noise and a large alpha the stochastic posterior is risk seeking (the risk-sensitive
+        recursion P~ = (P^-1 + alpha Sigma_eta)^-1 discounts the cost of noise), and its plan is then no
+        estimate of what the policy achieves.
 
-        Raises NumericalError naming the (1-based) iteration and the time step when a covariance
+        Raises NumericalError naming the (1-based) iteration, its phase and the time step when a covariance
         loses definiteness, a value becomes non-finite or the user's functions fail numerically; its
-        ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none).
+        ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none). Any
+        other exception (one the user's f or h raises, say) propagates as it is, with a note naming the
+        phase and iteration (``error.__notes__``, shown in its traceback).
 
         With ``starts`` (see the class), every start runs these phases in lock step, one iteration of each
         per round: ``max_time`` bounds them all together, progress lines carry a "start b/B" tag (and one
@@ -361,16 +368,16 @@ class I2C:
             max_time = _checks.positive_float("max_time", max_time)
         total = iterations + refine + (1 if polish else 0)
         if self.starts is None:
-            result = drive(self._phases(_Run(self, progress, callback, max_time, total), iterations, refine, polish,
-                                        tol))
+            states = [_Run(self, progress, callback, max_time, total)]
+            result = drive(self._phases(states[0], iterations, refine, polish, tol))
         else:
-            started, B, runs = time.perf_counter(), len(self.starts), []
+            started, B, states, runs = time.perf_counter(), len(self.starts), [], []
             for b, prior in enumerate(self.starts):
                 start = self._start(prior)
-                run = _Run(start, progress, callback, max_time, total, started, f"start {b}/{B}  ")
-                runs.append(start._phases(run, iterations, refine, polish, tol))
+                states.append(_Run(start, progress, callback, max_time, total, started, f"start {b}/{B}  "))
+                runs.append(start._phases(states[-1], iterations, refine, polish, tol))
             result = fit_starts(runs, self.starts, self.batched, progress)
-        _warn_if_plan_disagrees(result)
+        _warn_if_plan_disagrees(result, any(state.cut_off for state in states))
         return result
 
     def _phases(self, run: _Run, iterations: int, refine: int, polish: int, tol: float | None):
@@ -382,6 +389,9 @@ class I2C:
             alpha = self.alpha_update.start(self.alpha, self.graph.with_prior(self.prior, self.alpha), self.backend)
         except (NumericalError, np.linalg.LinAlgError) as error:
             raise _located(error, 0, None) from error
+        except Exception as error:  # the user's f or h, say: its own type, with where it happened
+            run.note(error, "alpha_update.start, before EM iteration 1")
+            raise
         prior = self.prior
         for n in range(iterations):
             if run.out_of_time():
@@ -415,6 +425,9 @@ REFINE_PATIENCE = 3
 REFINE_TOL = 1e-4
 #: Planned and rollout costs further apart than this factor trigger a warning (see ``I2C.fit``).
 PLAN_ROLLOUT_FACTOR = 10.0
+#: The failures inside fit that are reported as a NumericalError at their iteration and phase (any other error,
+#: such as one the user's f or h raises, keeps its type and gets a note saying where it happened).
+_NUMERICAL = (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError)
 
 
 class _Run:
@@ -431,7 +444,9 @@ class _Run:
         self.graph = solver.graph
         self.ahead = None  # (prior, alpha, graph, E-step answer) computed ahead for the next iteration
         self._latest = self._best = None  # (I2CResult without its history, the number of records it has)
+        self.polished: Polished | None = None  # the polish phase's Gauss-Newton run
         self.covariance = self.task.terminal_distribution is not None
+        self.cut_off = False  # max_time stopped the fit
 
     @property
     def result(self) -> I2CResult | None:
@@ -448,10 +463,13 @@ class _Run:
             return None
         result, n = kept
         columns = np.array(self.records[:n], dtype=np.float64).T
-        return result._replace(history=History(*columns, phase=np.array(self.phases[:n])))
+        return result._replace(history=History(*columns, phase=np.array(self.phases[:n])), polish=self.polished)
 
     def out_of_time(self) -> bool:
-        return self.max_time is not None and time.perf_counter() - self.started > self.max_time
+        """Whether ``max_time`` is spent (then ``cut_off`` is set: the fit stops short of its plan)."""
+        if self.max_time is not None and time.perf_counter() - self.started > self.max_time:
+            self.cut_off = True
+        return self.cut_off
 
     def last_rollout(self) -> float:
         return self.records[-1][6] if self.records else float("inf")
@@ -497,8 +515,11 @@ class _Run:
                 self.ahead = (new_prior, new_alpha, following, answer)
             else:
                 achieved = yield monitor
-        except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
-            raise _located(error, i, self.best) from error
+        except _NUMERICAL as error:
+            raise _located(error, i, self.best, phase) from error
+        except Exception as error:
+            self.note(error, fit_location(i, phase))
+            raise
         self._record(i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved,
                      time.perf_counter() - start, phase)
         return new_alpha, new_prior
@@ -508,18 +529,27 @@ class _Run:
         solver, i = self.solver, len(self.records) + 1
         start = time.perf_counter()
         try:
-            polished = polish_plan(self.task, self.result.policy, iterations=iterations)
+            polished = self.polished = polish_plan(self.task, self.result.policy, iterations=iterations)
             if not polished.cost < self.last_rollout():
                 return
             graph = self.graph.with_prior(polished.prior, alpha)
             posterior, fwd = yield EStepRequest(graph, solver.backend, solver.smoother)
             achieved = yield RolloutRequest(self.task, posterior.policy(), _rollout_cost)
-        except (NumericalError, np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
-            raise _located(error, i, self.best) from error
+        except _NUMERICAL as error:
+            raise _located(error, i, self.best, "polish") from error
+        except Exception as error:
+            self.note(error, fit_location(i, "polish"))
+            raise
         if not achieved < self.last_rollout():
             return
         self._record(i, graph, posterior, fwd, alpha, alpha, posterior.policy(), float("nan"), float("nan"),
                      achieved, time.perf_counter() - start, "polish")
+
+    def note(self, error: Exception, where: str) -> None:
+        """Say where in the fit an error that is not numerical (the user's f or h raised, say) happened, as a
+        note on the error itself: its type stays the user's to catch."""
+        tag = f" ({self.tag.strip()})" if self.tag else ""  # a multi-start's "start b/B"
+        error.add_note(f"(raised in I2C.fit{tag}, {where})")
 
     def _record(self, i, graph, posterior, fwd, alpha, new_alpha, new_prior, beta, kl, achieved, elapsed,
                 phase) -> None:
@@ -550,23 +580,31 @@ def _rollout_cost(task: Task, policy) -> float:
     return cost if np.isfinite(cost) else float("inf")
 
 
-def _warn_if_plan_disagrees(result) -> None:
+def _warn_if_plan_disagrees(result, cut_off: bool) -> None:
+    """Warn when the final planned and rollout costs differ by more than PLAN_ROLLOUT_FACTOR, saying why: a fit
+    that max_time cut off (``cut_off``) stopped before its plan settled; otherwise the usual cause is a risk
+    seeking stochastic posterior."""
     if result is None:
         return
     planned, achieved = result.posterior.total_cost, result.history.rollout_cost[-1]
     if planned > 0 and achieved > 0 and max(planned / achieved, achieved / planned) > PLAN_ROLLOUT_FACTOR:
+        if cut_off:
+            why = (f"max_time cut the fit off after {result.history.iterations} iterations, before the plan "
+                   "settled (give it more time)")
+        else:
+            why = ("with process noise and a large alpha the stochastic posterior is risk seeking; plan "
+                   "certainty-equivalent with stochastic=False, or lower alpha")
         warnings.warn(f"the planned cost {planned:.4g} and the noise-free rollout cost {achieved:.4g} of the "
                       f"policy differ by more than {PLAN_ROLLOUT_FACTOR:g}x: the plan is no estimate of what the "
-                      "policy achieves (with process noise and a large alpha the stochastic posterior is risk "
-                      "seeking; plan certainty-equivalent with stochastic=False, or lower alpha)",
-                      RuntimeWarning, stacklevel=3)
+                      f"policy achieves ({why})", RuntimeWarning, stacklevel=3)
 
 
-def _located(error: Exception, iteration: int, best) -> NumericalError:
-    """Any numerical failure inside fit as a NumericalError at its (1-based) iteration, carrying ``best``."""
+def _located(error: Exception, iteration: int, best, phase: str | None = None) -> NumericalError:
+    """Any numerical failure inside fit as a NumericalError at its (1-based) iteration of ``phase``, carrying
+    ``best``."""
     if isinstance(error, NumericalError):
-        return error.at_iteration(iteration, best)
-    return NumericalError(f"{type(error).__name__}: {error}").at_iteration(iteration, best)
+        return error.at_iteration(iteration, best, phase)
+    return NumericalError(f"{type(error).__name__}: {error}").at_iteration(iteration, best, phase)
 
 
 def default_beta(task: Task) -> BetaSchedule:

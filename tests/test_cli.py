@@ -65,6 +65,22 @@ def test_solve_linear_writes_every_output_and_summary_matches(tmp_path, capsys):
     assert summary["task_parameters"]["horizon"] == 60 and summary["task_parameters"]["plant"] is None
     assert summary["phases"]["em"]["iterations"] == 5 and summary["phases"]["refine"]["iterations"] == 0
     assert summary["phases"]["em"]["wall_time_s"] == pytest.approx(arrays["time"].sum(), rel=1e-12)
+    # every column of the history, under its own name
+    assert set(i2c.em.History._fields) <= set(arrays.files)
+    assert arrays["phase"].tolist() == ["em"] * 5 and arrays["rollout_cost"].shape == (5,)
+    assert np.isnan(arrays["beta"]).all() and np.isnan(arrays["terminal_kl"]).all()  # no terminal distribution
+
+
+def test_the_summary_reports_what_the_polish_ran(tmp_path, capsys):
+    out = tmp_path / "pendulum"
+    assert main(["solve", "pendulum", "--quiet", "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
+    polish = json.loads((out / "summary.json").read_text())["phases"]["polish"]
+    direct = i2c.I2C(i2c.tasks.make("pendulum")).fit()
+    assert direct.polish.iterations > 1 and direct.history.phase[-1] == "polish"  # measured: 67 iterations, kept
+    assert (polish["iterations"], polish["converged"], polish["kept"]) == (direct.polish.iterations,
+                                                                           direct.polish.converged, True)
+    assert f"+ polish ({direct.polish.iterations} Gauss-Newton iterations, kept)" in stdout
 
 
 def test_cartpole_writes_a_real_time_gif_and_a_refine_phase(tmp_path, capsys):
@@ -331,7 +347,8 @@ def test_version_module_entry_point_and_help_texts(capsys):
     version = subprocess.run([sys.executable, "-m", "i2c_fg", "--version"], capture_output=True, text=True, env=ENV)
     assert version.returncode == 0 and version.stdout.strip() == f"i2c-fg {i2c.__version__}"
     for command, expected in ((["solve"], ["--refine", "--tol", "--max-time", "--force",
-                                             "same points and weights as cubature"]),
+                                             "same points and weights as cubature",
+                                             "when the noise-free rollout cost of the posterior controller changes"]),
                               (["study"], ["moment accuracy", "(default: out/inference_study)"])):
         with pytest.raises(SystemExit) as exit_:
             main([*command, "--help"])
@@ -353,6 +370,9 @@ def test_tasks_lists_the_registry_with_one_line_each():
     lines = proc.stdout.strip().splitlines()
     assert proc.returncode == 0 and [line.split()[0] for line in lines] == i2c.tasks.names()
     assert "Pendulum swing-up" in proc.stdout and "rollouts on the PyBullet plant" in proc.stdout
+    # the descriptions start in one column, past the longest name
+    starts = {len(line) - len(line[len(line.split()[0]):].lstrip()) for line in lines}
+    assert len(starts) == 1 and starts.pop() > max(len(name) for name in i2c.tasks.names())
 
 
 def test_solve_with_a_baseline_method_writes_the_same_outputs(tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -138,6 +140,65 @@ def test_non_finite_dynamics_are_reported_with_iteration_and_time_step_and_best_
     assert error.result.posterior.log_likelihood == error.result.history.log_likelihood.max()
 
 
+def _switched_task():
+    """A nonlinear task whose dynamics switch, when told, to returning NaN or raising the user's own error."""
+    mode = {"now": None}
+
+    def f(x, u):
+        if mode["now"] == "raise":
+            raise KeyError("the user's model failed")
+        out = x + 0.1 * np.concatenate([x[:, 1:], np.sin(u)], axis=1)
+        if mode["now"] == "nan":
+            out[:] = np.nan
+        return out
+
+    dyn = i2c.FunctionDynamics(f, 2, 1, noise_cov=1e-4 * np.eye(2))
+    cost = i2c.QuadraticCost(np.zeros(3), np.eye(3))
+    return i2c.Task(dyn, cost, i2c.Gaussian(np.ones(2), 1e-2 * np.eye(2)), horizon=10), mode
+
+
+def _switch_after(mode: dict, iteration: int, to: str):
+    def callback(i, posterior, alpha):
+        if i == iteration:
+            mode["now"] = to
+    return callback
+
+
+def test_a_failure_in_the_polish_names_the_dynamics_the_phase_and_the_time_step_and_keeps_the_best_result():
+    task, mode = _switched_task()
+    solver = i2c.I2C(task, alpha_update="fixed")
+    with pytest.raises(i2c.NumericalError) as info:
+        solver.fit(iterations=3, refine=0, polish=5, callback=_switch_after(mode, 3, "nan"))
+    error = info.value
+    # f(x_0, u_0) on the rollout of the EM controller is the first non-finite value: time step 0
+    assert (error.phase, error.iteration, error.time_step) == ("polish", 4, 0)
+    assert str(error) == ("the dynamics f returned non-finite values on the rollout of the controller to polish "
+                          "(polish phase, iteration 4, time step 0)")
+    assert error.result is not None and error.result.history.iterations == 3
+
+
+def test_a_failure_in_the_refine_phase_names_it():
+    task, mode = _switched_task()
+    # iteration 3's E-step ran with iteration 2's (before the switch); iteration 4's is the first to fail
+    with pytest.raises(i2c.NumericalError, match=r"\(refine phase, iteration 4, time step 0\)") as info:
+        i2c.I2C(task, alpha_update="fixed").fit(iterations=1, refine=3, polish=0,
+                                                callback=_switch_after(mode, 2, "nan"))
+    assert info.value.phase == "refine" and info.value.result is not None
+
+
+@pytest.mark.parametrize("phases, switch, where", [
+    ({"iterations": 4, "refine": 0, "polish": 0}, 2, "EM iteration 3"),
+    ({"iterations": 1, "refine": 3, "polish": 0}, 1, "refine phase, iteration 2"),
+    ({"iterations": 3, "refine": 0, "polish": 5}, 3, "polish phase, iteration 4"),
+])
+def test_an_error_the_users_function_raises_keeps_its_type_with_a_note_naming_phase_and_iteration(phases, switch,
+                                                                                                  where):
+    task, mode = _switched_task()
+    with pytest.raises(KeyError, match="the user's model failed") as info:
+        i2c.I2C(task, alpha_update="fixed").fit(callback=_switch_after(mode, switch, "raise"), **phases)
+    assert info.value.__notes__ == [f"(raised in I2C.fit, {where})"]
+
+
 def test_lost_definiteness_is_reported():
     """A hugely unstable system overflows the covariance recursion: detected, not propagated."""
     dyn = i2c.LinearDynamics(np.array([[1e90]]), np.array([[1.0]]))
@@ -192,3 +253,21 @@ def test_each_iteration_calls_f_once_per_step_and_records_its_own_controllers_ro
     assert n == 6 + refine and calls["n"] == (n + 1) * task.horizon
     independent = [rollout_cost(base, policy) for policy in policies]  # the numba model, rolled out on its own
     np.testing.assert_allclose(result.history.rollout_cost, independent, rtol=1e-12)
+
+
+def test_a_fit_cut_off_by_max_time_blames_the_cut_when_its_plan_and_rollout_disagree():
+    """The double cart-pole's fourth iteration plans 92.4 against a rollout that overflows (inf): a fit cut off
+    there has a plan unlike its rollout because it stopped, not because its posterior is risk seeking."""
+    task = i2c.tasks.make("double_cartpole")
+    i2c.I2C(task).fit(iterations=1, polish=0)  # compiled before the clock matters
+
+    def stall(i, posterior, alpha):
+        if i == 4:
+            time.sleep(1.5)
+
+    with pytest.warns(RuntimeWarning, match="differ by more than") as caught:
+        result = i2c.I2C(task).fit(max_time=1.0, callback=stall)
+    assert result.history.iterations == 4
+    message = str(caught[0].message)
+    assert "max_time cut the fit off after 4 iterations, before the plan settled" in message
+    assert "risk seeking" not in message

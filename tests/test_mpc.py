@@ -207,12 +207,25 @@ def test_bad_input_is_refused_before_any_work():
         MPC(i2c.tasks.make("cartpole"), window=10, sweeps=1, warm_start=1)
 
 
+def test_a_user_task_must_give_the_window_sweeps_and_warm_start_as_the_docstring_says():
+    task, _, _ = _failing_pendulum(after_step=-1, from_call=1)
+    assert "must be given for any other task" in " ".join(MPC.__doc__.split())
+    for missing in ("window", "sweeps", "warm_start"):
+        given = {"window": 10, "sweeps": 1, "warm_start": 2}
+        del given[missing]
+        with pytest.raises(ValueError, match=f"{missing} must be given for task 'task' \\(no MPC defaults for it\\)"):
+            MPC(task, observation="full", **given)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["pendulum"], "task must be one of cartpole, quadcopter, got 'pendulum'"),
     (["quadcopter", "--seeds", "0"], "--seeds must be an integer >= 1, got 0"),
     (["quadcopter", "--method", "cem"], "--method must be one of i2c, ilqr, got 'cem'"),
     (["quadcopter", "--noise", "medium"], "--noise must be one of low, high, got 'medium'"),
     (["quadcopter", "--bogus"], "unrecognized arguments: --bogus"),
+    (["cartpole", "--noise", "high"], "--noise is the quadcopter's sensor noise; cartpole is fully observed"),
+    (["quadcopter", "--out", "/proc/i2c_fg_mpc"], "--out /proc/i2c_fg_mpc is not writable: cannot create files in "
+                                                  "/proc"),  # /proc: even root cannot create files there
 ])
 def test_command_line_rejects_bad_arguments_with_one_line(argv, message, capsys):
     from i2c_fg.mpc import main
@@ -220,3 +233,72 @@ def test_command_line_rejects_bad_arguments_with_one_line(argv, message, capsys)
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
+
+
+def test_command_line_writes_its_directory_as_a_whole_and_refuses_a_used_one_without_force(tmp_path, capsys):
+    from i2c_fg.mpc import main
+
+    out = tmp_path / "run"
+    argv = ["quadcopter", "--seeds", "1", "--plant", "model", "--out", str(out)]
+    assert main(argv) == 0
+    written = ["episode.gif", "episode.png", "pose.png", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == written
+    assert f"wrote {', '.join(written)} to {out}" in capsys.readouterr().out
+    (out / "mine.txt").write_text("the user's")
+    assert main(argv) == 2  # before any work: no episode line
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--out {out} is not empty; use --force" in err
+    assert (out / "mine.txt").read_text() == "the user's"
+    assert main([*argv, "--force"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == written
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no staging directory left behind
+
+
+def _failing_pendulum(after_step: int, from_call: int):
+    """A fully observed pendulum (numpy model) whose f returns NaN from its ``from_call``-th call after the
+    episode's control step ``after_step`` (the disturbance hook marks the step), and the MPC keywords for it."""
+    calls = {"since": None}
+    dt = 0.05
+
+    def f(x, u):
+        omega = x[:, 1] + dt * (9.81 * np.sin(x[:, 0]) + u[:, 0] - 0.1 * x[:, 1])
+        y = np.stack([x[:, 0] + dt * omega, omega], axis=1)
+        if calls["since"] is not None:
+            calls["since"] += 1
+            if calls["since"] >= from_call:
+                y[:] = np.nan
+        return y
+
+    def mark(t):
+        if t == after_step:
+            calls["since"] = 0
+        return np.zeros(2)
+
+    dynamics = i2c.FunctionDynamics(f, 2, 1, noise_cov=1e-6 * np.eye(2))
+    cost = i2c.QuadraticCost(np.zeros(3), np.diag([10.0, 1.0, 0.1]))
+    task = i2c.Task(dynamics, cost, i2c.Gaussian(np.array([0.5, 0.0]), 1e-6 * np.eye(2)), 30, dt=dt,
+                    settings=i2c.Settings(control_prior=i2c.Gaussian(np.zeros(1), np.eye(1))))
+    return task, mark, calls
+
+
+@pytest.mark.parametrize("method, message", [
+    ("i2c", "dynamics factor: function returned non-finite values"),
+    ("ilqr", "the dynamics f returned non-finite values on the rollout of the window's controller"),
+])
+def test_a_failure_in_an_episode_names_its_control_step_and_the_step_in_the_window(method, message):
+    # after step 4's transition f is called by the plan of control step 5: once by the window task's probe of f,
+    # then once per window step (the E-step's forward sweep, or iLQR's warm-start rollout): its 5th call is
+    # window step 3
+    task, mark, _ = _failing_pendulum(after_step=4, from_call=5)
+    mpc = MPC(task, method=method, window=10, sweeps=1, warm_start=2, observation="full")
+    with pytest.raises(i2c.NumericalError) as info:
+        mpc.run(seed=0, noise=False, disturbance=mark)
+    assert (info.value.control_step, info.value.time_step) == (5, 3)
+    assert str(info.value) == f"{message} (MPC control step 5, window step 3)"
+
+
+def test_a_failure_in_the_warm_start_says_so():
+    task, _, calls = _failing_pendulum(after_step=-1, from_call=2)
+    calls["since"] = 0  # NaN from the first call after the window task's probe
+    with pytest.raises(i2c.NumericalError, match=r"\(MPC control step 0, warm start, window step 0\)$"):
+        MPC(task, window=10, sweeps=1, warm_start=2, observation="full").run(seed=0)
