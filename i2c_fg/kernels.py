@@ -1912,7 +1912,11 @@ class ShapeError(ValueError):
 
 def _call_back(slot: int, t: int, *args):
     fn, width = _python.functions[slot]
-    y = np.ascontiguousarray(fn(*args), dtype=np.float64)
+    try:
+        y = np.ascontiguousarray(fn(*args), dtype=np.float64)
+    except Exception as error:  # the user's: its own type, with where it happened
+        error.add_note(f"(raised by {('f(x, u)', 'h(x, u)', 'h_T(x)')[slot]} at time step {t})")
+        raise
     if y.shape != (args[0].shape[0], width):
         raise ShapeError(slot, t, y.shape, (args[0].shape[0], width))
     return y

@@ -37,7 +37,7 @@ import numpy as np
 from . import _checks
 from .covariance import terminal_estep
 from .estep import estep, estep_batch
-from .gaussian import NumericalError
+from .gaussian import NumericalError, fit_location
 from .graph import ControlGraph
 from .policy import LinearGaussianPolicy
 from .problem import Task
@@ -143,6 +143,10 @@ class Starts(NamedTuple):
     def failed(self) -> tuple[int, ...]:
         """The indices of the starts that failed."""
         return tuple(b for b, error in enumerate(self.errors) if error is not None)
+
+    def __repr__(self) -> str:  # the fields hold every start's whole result: the summary instead
+        costs = np.array2string(np.asarray(self.rollout_cost), precision=6)
+        return f"Starts(count={self.count}, best={self.best}, rollout_cost={costs}, failed={self.failed})"
 
 
 # --- the starts' priors (validated at the boundary) -------------------------------------------------
@@ -273,7 +277,7 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
                     np.array(active, dtype=int))
     if progress:
         for b in range(B):
-            state = (f"failed at EM iteration {errors[b].iteration}" if errors[b] is not None
+            state = (f"failed at {fit_location(errors[b].iteration, errors[b].phase)}" if errors[b] is not None
                      else "ran no iteration" if results[b] is None
                      else f"final rollout {cost[b]:12.6g}  {results[b].history.iterations} iterations")
             print(f"start {b}/{B}  {state}" + ("  (best)" if ran and b == best else ""), file=sys.stderr)
@@ -281,7 +285,7 @@ def fit_starts(runs: Sequence[Run], priors: Sequence[LinearGaussianPolicy], batc
         first = errors[0]
         partial = None if first.result is None else first.result._replace(starts=report)
         raise NumericalError(f"every one of the {B} starts failed; start 0: {first.detail}", first.time_step,
-                             first.iteration, partial)
+                             first.iteration, partial, phase=first.phase)
     if not ran:
         return None
     return results[best]._replace(starts=report)

@@ -196,7 +196,11 @@ def test_an_error_the_users_function_raises_keeps_its_type_with_a_note_naming_ph
     task, mode = _switched_task()
     with pytest.raises(KeyError, match="the user's model failed") as info:
         i2c.I2C(task, alpha_update="fixed").fit(callback=_switch_after(mode, switch, "raise"), **phases)
-    assert info.value.__notes__ == [f"(raised in I2C.fit, {where})"]
+    *inside, located = info.value.__notes__
+    assert located == f"(raised in I2C.fit, {where})"
+    # raised inside the compiled sweep (EM, refine), its callback names the function and the time step first;
+    # the polish rolls out in Python
+    assert inside == ([] if "polish" in where else ["(raised by f(x, u) at time step 0)"])
 
 
 def test_lost_definiteness_is_reported():

@@ -287,3 +287,22 @@ def test_a_batched_round_answers_every_request_as_it_would_alone(backend, monkey
                 assert a == b
             else:
                 np.testing.assert_allclose(a, b, rtol=ROUND_OFF)
+
+
+def test_the_starts_report_prints_short():
+    """repr(result.starts) is a summary, not every start's whole result (it ran to ~600k characters)."""
+    task = i2c.tasks.make("pendulum")
+    starts = i2c.I2C(task, starts=3).fit(iterations=2, refine=0, polish=0).starts
+    text = repr(starts)
+    assert len(text) < 300 and text.startswith("Starts(count=3, best=") and "failed=()" in text
+
+
+def test_when_every_start_fails_the_error_keeps_its_phase():
+    """Every start failing in the refine phase: the error says so (it lost the phase and read as EM's)."""
+    from test_em import _switch_after, _switched_task
+
+    task, mode = _switched_task()
+    with pytest.raises(i2c.NumericalError, match="every one of the 2 starts failed") as info:
+        i2c.I2C(task, alpha_update="fixed", starts=2).fit(iterations=1, refine=3, polish=0,
+                                                          callback=_switch_after(mode, 1, "nan"))
+    assert info.value.phase == "refine" and "refine phase, iteration" in str(info.value)
