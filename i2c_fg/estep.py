@@ -33,10 +33,11 @@ which gives the posterior controller p(u_t | x_t): K_t = -R_uu^-1 R_ux, k_t = R_
 Sigma_pi,t = R_uu^-1 R_uu^-T, the conditional of x_{t+1} given tau_t, and the message (R_xx, d_x) to x_t.
 Combined with x_0's prior it gives the smoothed x_0; the marginals then follow forward, each a sum of
 PSD terms: Sigma_tau = [[S, S K^T], [K S, K S K^T + Sigma_pi]], S_{t+1} = G Sigma_tau G^T + Sigma_w.
-Where the forward sweep runs compiled with a dynamics function and cost functions (the standard graph of
-a nonlinear task), this backward pass and the expected costs follow in the same compiled call, the same
-kernels on the same arrays (bit for bit :func:`information_smoother`'s; anything they cannot finish is
-left to it, which says why).
+Where the forward sweep runs compiled with a dynamics function (the standard graph of a nonlinear task,
+its costs affine, compiled or a user's numpy functions), this backward pass and the compiled costs'
+expected values follow in the same compiled call, the same kernels on the same arrays (bit for bit
+:func:`information_smoother`'s and the posterior's; anything they cannot finish is left to them, which
+say why).
 
 ``smoother="rts"`` is the paper's covariance-form RTS sweep on tau (J_t = C_C,t F^T P_{t+1}^-1,
 mean_t = mu_C,t + J_t (s_{t+1} - m_{t+1}), cov_t = C_C,t + J_t (S_{t+1} - P_{t+1}) J_t^T); it loses
@@ -121,7 +122,7 @@ class Posterior(NamedTuple):
     @property
     def total_cost(self) -> float:
         """Expected cost of the whole trajectory under the posterior."""
-        return float(self.expected_cost.sum())
+        return float(np.sum(self.expected_cost))
 
     def policy(self) -> LinearGaussianPolicy:
         """The posterior controller p(u_t | x_t): K_t = Sigma_ux Sigma_xx^-1, k_t, Sigma_pi,t (the default
@@ -138,9 +139,7 @@ class Forward(NamedTuple):
     cross: Cov(x_{t+1}, tau_t) [T, dx, d];
     terminal_mean/terminal_cov: x_T after the measurements at T; log_likelihood; linearization;
     rollout: (states [T+1, dx], commanded actions [T, du]) of the noise-free rollout that rode along the
-    compiled sweep's calls of f (:func:`forward`'s ``rollout``), None when none did; smoothed: internal, the
-    backward pass that followed in the same compiled call when the E-step asked for it (see
-    :func:`_posterior_of_sweep`), else None.
+    compiled sweep's calls of f (:func:`forward`'s ``rollout``), None when none did.
     """
 
     prior_mean: np.ndarray
@@ -155,7 +154,11 @@ class Forward(NamedTuple):
     log_likelihood: float
     linearization: Linearization
     rollout: tuple | None = None
-    smoothed: tuple | None = None
+
+
+class _Swept(Forward):
+    """The Forward of a compiled sweep that ran the E-step's backward pass too, which it carries in
+    ``_smoothed`` (internal: :func:`_posterior_of_sweep`)."""
 
 
 # --- the typed steps (compiled: i2c_fg.kernels; the sweeps below call them) -----------------------
@@ -211,7 +214,7 @@ def forward(graph: ControlGraph, backend=None, condition: bool = True, rollout=N
 
 
 def _forward(graph: ControlGraph, backend, condition: bool, rollout, smooth: bool = False) -> Forward:
-    """:func:`forward`; ``smooth``: a compiled sweep runs the backward pass too (``Forward.smoothed``)."""
+    """:func:`forward`; ``smooth``: a compiled sweep runs the backward pass too (:class:`_Swept`)."""
     with np.errstate(over="ignore", invalid="ignore"):
         plan = _compiled_plan(graph, backend)
         if plan is not None:
@@ -502,7 +505,7 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts, 
     (:func:`forward`; all None or none). When a stacked call of a model function raises (or a numba one
     returns the wrong shape, its way of raising), each graph is swept on its own, so that a failure is its
     own graph's. ``smooth``: each graph's backward pass follows in the same call where the kernel can run it
-    (``Forward.smoothed``; :func:`i2c_fg.kernels.run_forward_sweep`)."""
+    (:class:`_Swept`; :func:`i2c_fg.kernels.run_forward_sweep`)."""
     graph = graphs[0]
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     B = len(graphs)
@@ -536,18 +539,20 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts, 
                 raise ValueError(f"rollout must be (x0 [{dx}], K [{T}, {du}, {dx}], k [{T}, {du}]), got shapes "
                                  f"{[list(a.shape) for a in rollout]}")
         rolled = tuple(_stack(column) for column in zip(*rolled))
-    whitened = [g.initial.whitened for g in graphs]
-    smooth = (_stack([W for W, _ in whitened]), _stack([w for _, w in whitened])) if smooth and condition and \
-        all(w is not None for w in whitened) else None
+    x0_whitened = None  # x_0's whitened priors, for the backward passes in the sweep's call
+    if smooth and condition:
+        whitened = [g.initial.whitened for g in graphs]
+        if all(w is not None for w in whitened):
+            x0_whitened = (_stack([W for W, _ in whitened]), _stack([w for _, w in whitened]))
     names = ("dynamics", "cost", "terminal cost")
     if plan.python is None:
-        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, rollout=rolled, smooth=smooth)
+        out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, rollout=rolled, smooth=x0_whitened)
     else:
         python = tuple(m is not None for m in plan.python)
         try:
             with kernels.python_functions(*plan.python):
                 out = kernels.run_forward_sweep(plan.f, plan.h, plan.h_T, *arguments, python=python, rollout=rolled,
-                                                smooth=smooth)
+                                                smooth=x0_whitened)
         except kernels.ShapeError as error:
             if B > 1:
                 return [_attempt_forward(g, plan, condition, backend, r, smooth) for g, r in zip(graphs, rollouts)]
@@ -617,8 +622,13 @@ def _forward_of(graph, plan, condition, messages, rec, rollout, log_lik, smoothe
         log_lik += sum(f.log_normalizer(graph.alpha) for f in graph.costs)
     else:
         log_lik = float("nan")
-    return Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C,
-                   float(log_lik), lin, rollout, smoothed)
+    fwd = Forward(prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, mu, C, float(log_lik),
+                  lin, rollout)
+    if smoothed is None:
+        return fwd
+    swept = _Swept(*fwd)
+    swept._smoothed = smoothed
+    return swept
 
 
 _SWEEP_FAILURES = {1: "dynamics factor: function returned non-finite values",
@@ -811,7 +821,7 @@ def estep(graph: ControlGraph, backend=None, smoother: str = "information",
 
 def _backward(graph: ControlGraph, backend, smoother: str, fwd: Forward) -> tuple[Posterior, Forward]:
     """The E-step after its forward sweep: the backward pass and the posterior's expected costs."""
-    if smoother == "information" and fwd.smoothed is not None:
+    if smoother == "information" and getattr(fwd, "_smoothed", None) is not None:
         return _posterior_of_sweep(graph, backend, fwd), fwd
     if smoother == "information":
         smoothed = information_smoother(graph, fwd.linearization)
@@ -855,8 +865,7 @@ def forward_batch(graphs, backend=None, rollouts=None) -> list:
 
 
 def _forward_batch(graphs, backend, rollouts, smooth: bool = False) -> list:
-    """:func:`forward_batch`; ``smooth``: the compiled sweeps run the backward passes too
-    (``Forward.smoothed``)."""
+    """:func:`forward_batch`; ``smooth``: the compiled sweeps run the backward passes too (:class:`_Swept`)."""
     out: list = [None] * len(graphs)
     rollouts = [None] * len(graphs) if rollouts is None else list(rollouts)
     sweeps, requests = {}, {}
@@ -947,10 +956,10 @@ def prior_marginals(graph: ControlGraph, backend=None) -> Posterior:
 
 
 def _posterior_of_sweep(graph: ControlGraph, backend, fwd: Forward) -> Posterior:
-    """The posterior from the backward pass that followed the compiled sweep (``Forward.smoothed``: the
+    """The posterior from the backward pass that followed the compiled sweep (``fwd._smoothed``: the
     marginals, x_T's, the posterior controller's arrays, the expected costs and the cost families they
     include): what :func:`information_smoother` and :func:`_posterior` give, from the same kernels."""
-    mean, cov, s, S, K, k, Spi, expected, done = fwd.smoothed
+    mean, cov, s, S, K, k, Spi, expected, done = fwd._smoothed
     return _posterior(graph, backend, Smoothed(mean, cov, Gaussian._of(s, S), _policy(K, k, Spi)),
                       fwd.log_likelihood, expected, done)
 

@@ -80,7 +80,7 @@ def contiguous(*arrays):
 def readable(*arrays):
     """float64 and C-contiguous, read-only ones kept as they are (no copy): the inputs of the kernels whose
     signatures take read-only arrays (:func:`run_forward_sweep`, :func:`expected_costs`,
-    :func:`affine_rollouts`, :func:`quadratic_costs`), which accept writeable ones too. The library freezes
+    :func:`affine_rollouts`), which accept writeable ones too. The library freezes
     its policies', factors' and rules' arrays; :func:`contiguous` copies those on every call."""
     return tuple(np.ascontiguousarray(a, dtype=np.float64) for a in arrays)
 

@@ -535,21 +535,21 @@ def _posterior_fields(post):
 
 @pytest.mark.parametrize("python", [False, True])
 def test_the_backward_pass_in_the_compiled_sweep_equals_the_information_smoother_bit_for_bit(python):
-    """The E-step's backward pass and expected costs, run in the sweep's compiled call (``Forward.smoothed``),
+    """The E-step's backward pass and expected costs, run in the sweep's compiled call (``fwd._smoothed``),
     are the information smoother's and the posterior's own (the same kernels on the same arrays), alone and
     for B starts side by side; with a Python h the expected costs are left to the posterior's batched path."""
-    from i2c_fg.estep import _posterior, estep_batch, information_smoother
+    from i2c_fg.estep import Forward, _posterior, estep_batch, information_smoother
 
     task = pendulum_task(python)
     graphs = _batch_graphs(task, [0, 1, 2])
     for graph, (post, fwd) in zip(graphs, [*estep_batch(graphs, i2c.Cubature())[:2], estep(graphs[2], i2c.Cubature())]):
-        assert fwd.smoothed is not None  # the fused path ran
-        assert len(fwd.smoothed[-1]) == (0 if python else 2)  # the cost families whose expected costs are in
+        assert fwd._smoothed is not None and isinstance(fwd, Forward) and len(fwd) == 12  # fused
+        assert len(fwd._smoothed[-1]) == (0 if python else 2)  # the cost families whose expected costs are in
         generic = _posterior(graph, i2c.Cubature(), information_smoother(graph, fwd.linearization), fwd.log_likelihood)
         for ours, theirs in zip(_posterior_fields(post), _posterior_fields(generic)):
             np.testing.assert_array_equal(ours, theirs)
         assert post.log_likelihood == generic.log_likelihood and post.cost_rank == generic.cost_rank
-    assert forward(graphs[0], i2c.Cubature()).smoothed is None  # the public forward sweep runs none
+    assert not hasattr(forward(graphs[0], i2c.Cubature()), "_smoothed")  # the public forward sweep runs none
 
 
 def test_a_backward_pass_the_compiled_sweep_cannot_finish_is_left_to_the_smoother_which_says_why():
