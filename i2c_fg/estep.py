@@ -434,6 +434,7 @@ class _Plan(NamedTuple):
     rule_tau: tuple
     rule_x: tuple
     python: tuple | None = None  # (f, h, h_T) as (function, output width) or None: Python models called back
+    fixed: tuple = ()  # the sweep's inputs of the dynamics and cost families: (Q, F, c, low, high, E, y*, E_T, y_T)
 
 
 def _is_steps(steps, these: range) -> bool:
@@ -443,8 +444,25 @@ def _is_steps(steps, these: range) -> bool:
 
 def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
     """A plan for the compiled sweep, or None when a family is neither affine nor compiled, when the
-    graph has families beyond initial, control, dynamics and one stage and one terminal cost, or when the
-    backend is not a point-set rule."""
+    graph has families beyond initial, control, dynamics and one stage and one terminal cost, when the
+    control prior is neither affine nor an expert mixture, or when the backend is not a point-set rule.
+    What depends on the other families and the backend is formed once per graph and backend and kept with
+    the graph, so that the graphs EM makes of it (:meth:`ControlGraph.with_prior`) find it."""
+    kept = graph.__dict__.get("_compiled_plan")
+    if kept is None or kept[0] is not backend:
+        kept = (backend, _form_plan(graph, backend))
+        graph.__dict__["_compiled_plan"] = kept  # (a frozen dataclass: as functools.cached_property stores)
+    plan = kept[1]
+    if plan is None:
+        return None
+    control = graph.factors[plan.control]
+    if control.affine is None and not isinstance(control.policy, ExpertPolicy):  # no _control_arrays
+        return None
+    return plan
+
+
+def _form_plan(graph: ControlGraph, backend) -> _Plan | None:
+    """:func:`_compiled_plan` but for the control prior's kind."""
     index = {"control": None, "dynamics": None, "stage": None, "terminal": None}
     for i, f in enumerate(graph.factors):
         if f.kind in ("control", "dynamics"):
@@ -471,9 +489,6 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
             python[where] = (family.model, width)
         else:
             return None
-    control = graph.factors[index["control"]]
-    if control.affine is None and not isinstance(control.policy, ExpertPolicy):  # no _control_arrays
-        return None
     if any(f is not None for f in (*funcs.values(), *python.values())):
         rule_tau = None if backend is None else backend.rule(graph.dim_x + graph.dim_u)
         rule_x = None if backend is None else backend.rule(graph.dim_x)
@@ -483,9 +498,31 @@ def _compiled_plan(graph: ControlGraph, backend) -> _Plan | None:
         rule_tau = (np.zeros((1, graph.dim_x + graph.dim_u)), np.ones(1), np.ones(1))
         rule_x = (np.zeros((1, graph.dim_x)), np.ones(1), np.ones(1))
     models = (python["dynamics"], python["stage"], python["terminal"])
-    return _Plan(index["control"], index["stage"], index["dynamics"], index["terminal"], funcs["dynamics"],
+    plan = _Plan(index["control"], index["stage"], index["dynamics"], index["terminal"], funcs["dynamics"],
                  funcs["stage"], funcs["terminal"], kernels.readable(*rule_tau), kernels.readable(*rule_x),
                  models if any(m is not None for m in models) else None)
+    return plan._replace(fixed=_fixed_inputs(graph, plan))
+
+
+def _fixed_inputs(graph: ControlGraph, plan: _Plan) -> tuple:
+    """The compiled sweep's inputs of the dynamics and cost families (the same for every control prior)."""
+    T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
+    dyn = graph.factors[plan.dynamics]
+    Q = kernels.readable(dyn.noise_cov)[0]
+    if dyn.affine is not None:
+        F, c, _ = kernels.readable(*dyn.affine)
+        low = high = np.zeros(du)
+    else:
+        F, c = np.zeros((T, dx, dx + du)), np.zeros((T, dx))
+        low, high = ((np.full(du, -np.inf), np.full(du, np.inf)) if dyn.limits is None
+                     else kernels.readable(*dyn.limits))
+    stage = None if plan.stage is None else graph.factors[plan.stage]
+    terminal = None if plan.terminal is None else graph.factors[plan.terminal]
+    E = np.zeros((T, 0, dx + du)) if stage is None else kernels.readable(stage.measurement.E)[0]
+    y_star = np.zeros((T, 0)) if stage is None else kernels.readable(stage.measurement.target)[0]
+    E_T = np.zeros((0, dx)) if terminal is None else kernels.readable(terminal.measurement.E[0])[0]
+    y_T = np.zeros(0) if terminal is None else kernels.readable(terminal.measurement.target[0])[0]
+    return Q, F, c, low, high, E, y_star, E_T, y_T
 
 
 def _compiled_forward(graph: ControlGraph, plan: _Plan, condition: bool, backend, rollout=None,
@@ -509,21 +546,7 @@ def _compiled_forwards(graphs, plan: _Plan, condition: bool, backend, rollouts, 
     graph = graphs[0]
     T, dx, du = graph.horizon, graph.dim_x, graph.dim_u
     B = len(graphs)
-    dyn = graph.factors[plan.dynamics]
-    Q = kernels.readable(dyn.noise_cov)[0]
-    if dyn.affine is not None:
-        F, c, _ = kernels.readable(*dyn.affine)
-        low = high = np.zeros(du)
-    else:
-        F, c = np.zeros((T, dx, dx + du)), np.zeros((T, dx))
-        low, high = ((np.full(du, -np.inf), np.full(du, np.inf)) if dyn.limits is None
-                     else kernels.readable(*dyn.limits))
-    stage = None if plan.stage is None else graph.factors[plan.stage]
-    terminal = None if plan.terminal is None else graph.factors[plan.terminal]
-    E = np.zeros((T, 0, dx + du)) if stage is None else kernels.readable(stage.measurement.E)[0]
-    y_star = np.zeros((T, 0)) if stage is None else kernels.readable(stage.measurement.target)[0]
-    E_T = np.zeros((0, dx)) if terminal is None else kernels.readable(terminal.measurement.E[0])[0]
-    y_T = np.zeros(0) if terminal is None else kernels.readable(terminal.measurement.target[0])[0]
+    Q, F, c, low, high, E, y_star, E_T, y_T = plan.fixed  # (the sweep reads its inputs, writes none)
     alphas = np.array([float(g.alpha) for g in graphs])
     starts = [kernels.readable(g.initial.target(0), g.initial.noise(0, g.alpha)) for g in graphs]
     controls = [_control_arrays(g.factors[plan.control]) for g in graphs]
@@ -970,8 +993,9 @@ def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float,
     [T + 1]: those of the families in ``done``, already computed)."""
     T, dx = graph.horizon, graph.dim_x
     expected = np.zeros(T + 1) if expected is None else expected
+    done = {id(f) for f in done}
     for family in graph.costs:
-        if any(family is f for f in done):
+        if id(family) in done:
             continue
         _, stage, terminal = _step_split(_hashable(family.steps), T)
         if len(stage):

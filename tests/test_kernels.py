@@ -576,3 +576,13 @@ def test_the_sweeps_finiteness_check_names_the_first_row():
     assert kernels._first_nonfinite(a) == -1
     a[3, 2], a[4, 0] = np.nan, np.inf
     assert kernels._first_nonfinite(a) == 3
+
+
+def test_the_compiled_plan_is_formed_once_per_graph_and_backend():
+    """EM's graphs (with_prior) find the plan their first graph formed; another backend forms its own."""
+    graph = _batch_graphs(pendulum_task(False), [0])[0]
+    cubature, unscented = i2c.Cubature(), i2c.Unscented()
+    plan = _compiled_plan(graph, cubature)
+    following = graph.with_prior(graph.control.policy, 2.0)
+    assert _compiled_plan(following, cubature) is plan
+    assert _compiled_plan(following, unscented) is not plan and _compiled_plan(following, cubature) is not None

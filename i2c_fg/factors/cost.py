@@ -93,7 +93,7 @@ class CostFactor:
         sum_t 0.5 log pdet(Theta_t) (the Jacobian of z -> E z) and removes the zero padding rows of
         lower-rank steps (each contributed log N(0; 0, 1/alpha))."""
         log_pdet, padding = self._normalizer_terms
-        return log_pdet + 0.5 * padding * (np.log(2.0 * np.pi) - np.log(alpha))
+        return log_pdet + 0.5 * padding * (_LOG_2PI - np.log(alpha))
 
     @functools.cached_property
     def _normalizer_terms(self) -> tuple[float, int]:
@@ -135,6 +135,10 @@ class CostFactor:
             return expected_squared_distance(g_all, m.target, mean, cov, *rule)
         lins = [self.linear_at(t, mean[i], cov[i], backend) for i, t in enumerate(self.steps)]
         return m.expected_cost(LinearGaussian(*(np.stack(parts) for parts in zip(*lins))), mean, cov)
+
+
+#: log(2 pi), as numpy gives it.
+_LOG_2PI = np.log(2.0 * np.pi)
 
 
 def _affine(m: WhitenedMeasurement) -> LinearGaussian:
