@@ -348,9 +348,12 @@ class I2C:
 
         Raises NumericalError naming the (1-based) iteration, its phase and the time step when a covariance
         loses definiteness, a value becomes non-finite or the user's functions fail numerically; its
-        ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none). Any
-        other exception (one the user's f or h raises, say) propagates as it is, with a note naming the
-        phase and iteration (``error.__notes__``, shown in its traceback).
+        ``result`` holds the best iterate so far by the EM objective log p(z* | alpha) (None if none); a
+        ValueError, FloatingPointError or LinAlgError raised during the solve, the user's f or h's included,
+        is reported so, the original as its ``__cause__``. Any other exception (a KeyError the user's f
+        raises, say) propagates as it is, with a note naming the phase and iteration (``error.__notes__``,
+        shown in its traceback; raised inside the compiled sweep, a first note names the function and the
+        time step). A polish whose starting rollout diverges (EM's monitor gives inf) is skipped.
 
         With ``starts`` (see the class), every start runs these phases in lock step, one iteration of each
         per round: ``max_time`` bounds them all together, progress lines carry a "start b/B" tag (and one
@@ -525,7 +528,10 @@ class _Run:
         return new_alpha, new_prior
 
     def polish(self, iterations: int, alpha: float) -> None:
-        """The convergence phase (``i2c_fg.converge``): kept only when it lowers the rollout cost."""
+        """The convergence phase (``i2c_fg.converge``): kept only when it lowers the rollout cost; skipped
+        when the rollout it would start from diverges (EM's monitor gives inf: nothing to polish about)."""
+        if not np.isfinite(self.last_rollout()):
+            return
         solver, i = self.solver, len(self.records) + 1
         start = time.perf_counter()
         try:

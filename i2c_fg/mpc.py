@@ -460,6 +460,7 @@ class MPC:
                         began = time.perf_counter()
                         window = self.start(belief)
                         warm = time.perf_counter() - began
+                        warming = False  # what fails from here on is control step 0's own planning
                     began = time.perf_counter()
                     plan = self.plan(window, belief)
                 except NumericalError as error:  # its time step is the window's: say the episode's too

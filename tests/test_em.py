@@ -275,3 +275,12 @@ def test_a_fit_cut_off_by_max_time_blames_the_cut_when_its_plan_and_rollout_disa
     message = str(caught[0].message)
     assert "max_time cut the fit off after 4 iterations, before the plan settled" in message
     assert "risk seeking" not in message
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the plan and the diverging rollout disagree
+def test_the_polish_is_skipped_when_the_rollout_it_would_start_from_diverges():
+    """Four EM iterations on the double cart-pole leave a controller whose rollout diverges: the polish has
+    nothing to start from, so the fit returns EM's result (it used to fail in the polish)."""
+    result = i2c.I2C(i2c.tasks.make("double_cartpole")).fit(iterations=4, refine=0)
+    assert np.isinf(result.history.rollout_cost[-1]) and result.polish is None
+    assert list(result.history.phase) == ["em"] * 4

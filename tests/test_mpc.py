@@ -302,3 +302,12 @@ def test_a_failure_in_the_warm_start_says_so():
     calls["since"] = 0  # NaN from the first call after the window task's probe
     with pytest.raises(i2c.NumericalError, match=r"\(MPC control step 0, warm start, window step 0\)$"):
         MPC(task, window=10, sweeps=1, warm_start=2, observation="full").run(seed=0)
+
+
+def test_a_failure_in_control_step_0s_own_plan_is_not_the_warm_starts():
+    """iLQR-MPC without warm-start iterations (its start computes nothing): the first plan's failure is
+    control step 0's, not the warm start's."""
+    task, _, calls = _failing_pendulum(after_step=-1, from_call=2)
+    calls["since"] = 0  # NaN from the first call after the window task's probe
+    with pytest.raises(i2c.NumericalError, match=r"\(MPC control step 0, window step 0\)$"):
+        MPC(task, method="ilqr", window=10, sweeps=1, warm_start=0, observation="full").run(seed=0)
