@@ -9,6 +9,7 @@ line, exit status 1) that says where the essentials were kept.
 
 from __future__ import annotations
 
+import errno
 import os
 import secrets
 import shutil
@@ -38,7 +39,7 @@ class OutputDir:
         if raw.strip() == "":
             raise UsageError("--out must name a directory, got an empty string")
         self.target = Path(raw).expanduser().absolute()
-        self.shown = raw
+        self.shown, self.force = raw, force
         cwd = Path.cwd().resolve()
         resolved = self.target.resolve()
         if resolved == cwd or resolved in cwd.parents:
@@ -78,6 +79,9 @@ class OutputDir:
         previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             self.target.parent.mkdir(parents=True, exist_ok=True)
+            if not self.force and self.target.is_dir() and any(self.target.iterdir()):  # filled since the check
+                raise FileExistsError(errno.ENOTEMPTY, "it was filled while this run worked; not replaced without "
+                                                       "--force")
             if self.target.exists():
                 old = self._fresh(".i2c-fg-replaced-")
                 os.rename(self.target, old)

@@ -406,3 +406,21 @@ def test_covariance_control_solve_writes_the_kl_and_distribution_figures(tmp_pat
     summary = json.loads((out / "summary.json").read_text())
     assert summary["terminal_kl"] <= 1e-6 and "lqr_cost" not in summary  # control energy alone: no LQR reference
     assert {"kl.png", "distribution.png"} <= {p.name for p in out.iterdir()}
+
+
+def test_an_output_directory_filled_while_the_run_works_is_not_replaced(tmp_path, monkeypatch):
+    """--out checked empty at the start, then filled by someone else (another run, say) before the results
+    are committed: without --force it is left as it is and the run says so."""
+    from i2c_fg.output import OutputDir, OutputError
+
+    monkeypatch.chdir(tmp_path)
+    out = OutputDir("race", False)
+    (tmp_path / "race").mkdir()
+    (tmp_path / "race" / "theirs.txt").write_text("keep me")
+    with pytest.raises(OutputError, match="filled while this run worked"):
+        out.write(lambda staging: (staging / "ours.txt").write_text("ours"))
+    assert [p.name for p in (tmp_path / "race").iterdir()] == ["theirs.txt"]
+    assert not any(p.name.startswith(".i2c-fg-") for p in tmp_path.iterdir())  # no staging left behind
+    forced = OutputDir("race", True)
+    forced.write(lambda staging: (staging / "ours.txt").write_text("ours"))
+    assert [p.name for p in (tmp_path / "race").iterdir()] == ["ours.txt"]
