@@ -465,6 +465,8 @@ class MPC:
                     plan = self.plan(window, belief)
                 except NumericalError as error:  # its time step is the window's: say the episode's too
                     raise error.at_control_step(t, "warm start" if warming else None) from error
+                except ValueError as error:  # the window's task refused the model at the belief (non-finite f)
+                    raise NumericalError(str(error)).at_control_step(t, "warm start" if warming else None) from error
                 step_time[t] = time.perf_counter() - began
                 actions[t] = plan.action
                 eta = eta_root @ rng.standard_normal(dx)

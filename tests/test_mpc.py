@@ -311,3 +311,13 @@ def test_a_failure_in_control_step_0s_own_plan_is_not_the_warm_starts():
     calls["since"] = 0  # NaN from the first call after the window task's probe
     with pytest.raises(i2c.NumericalError, match=r"\(MPC control step 0, window step 0\)$"):
         MPC(task, method="ilqr", window=10, sweeps=1, warm_start=0, observation="full").run(seed=0)
+
+
+@pytest.mark.parametrize("method", ["i2c", "ilqr"])
+def test_a_model_the_windows_task_refuses_names_the_control_step(method):
+    """f non-finite at the belief itself (the window task's probe refuses it): a NumericalError at the control
+    step, where it was a bare ValueError."""
+    task, mark, _ = _failing_pendulum(after_step=4, from_call=1)
+    mpc = MPC(task, method=method, window=10, sweeps=1, warm_start=2, observation="full")
+    with pytest.raises(i2c.NumericalError, match=r"non-finite values at the initial state.*\(MPC control step 5\)$"):
+        mpc.run(seed=0, noise=False, disturbance=mark)
