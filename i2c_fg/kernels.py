@@ -109,6 +109,16 @@ def _unmanaged(typingctx, array):
     return array.copy(readonly=False)(array), codegen
 
 
+@intrinsic
+def _hold(typingctx, arrays):
+    """Keeps a tuple of arrays alive to this point and does nothing else: after it, in a function's last
+    lines, a local array may lend an unmanaged alias (:func:`_unmanaged`) to the code before it (numba
+    frees a local at its last use)."""
+    def codegen(context, builder, signature, args):
+        return context.get_dummy_value()
+    return types.none(arrays), codegen
+
+
 def _function_at(signature):
     """An intrinsic making the numba first-class function of ``signature`` whose compiled (C calling
     convention) wrapper is at an int64 address: what numba's own unboxing of a :class:`CompiledFunction`
@@ -877,20 +887,21 @@ def information_backward_into(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0, mean,
     T, dx, d = F.shape
     ncol = dx + d + 1
     rows = A.shape[1]
-    # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
-    F, c, Q, Kp, kp, Sp, A, r = (_unmanaged(F), _unmanaged(c), _unmanaged(Q), _unmanaged(Kp), _unmanaged(kp),
-                                 _unmanaged(Sp), _unmanaged(A), _unmanaged(r))
-    mean, cov, K, k, Spi = _unmanaged(mean), _unmanaged(cov), _unmanaged(K), _unmanaged(k), _unmanaged(Spi)
     du = d - dx
-    G = np.empty((T, dx, d))
-    g = np.empty((T, dx))
-    Sw = np.empty((T, dx, dx))
-    # work space: the loop allocates nothing
-    M = np.zeros((max(max(A_T.shape[0], dx) + dx + du + rows, ncol), ncol))
-    Lq, Lp, Wpi = np.zeros((dx, dx)), np.zeros((du, du)), np.zeros((du, du))
-    Ruu_inv, Rww_inv, LqRi = np.zeros((du, du)), np.zeros((dx, dx)), np.empty((dx, dx))
-    R, dv = A_T.copy(), r_T.copy()  # the message from x_{t+1}: R x = dv (+ noise)
-    R_next, dv_next = np.empty((dx, dx)), np.empty(dx)
+    # the arguments (held by the caller) and the work space (held to the end by _hold) as unmanaged aliases:
+    # their views and the kernels' arguments cost no reference counts (numba's are atomic)
+    u = _unmanaged
+    F, c, Q, Kp, kp, Sp, A, r = u(F), u(c), u(Q), u(Kp), u(kp), u(Sp), u(A), u(r)
+    mean, cov, s, S, K, k, Spi = u(mean), u(cov), u(s), u(S), u(K), u(k), u(Spi)
+    held = (np.empty((T, dx, d)), np.empty((T, dx)), np.empty((T, dx, dx)),
+            np.zeros((max(max(A_T.shape[0], dx) + dx + du + rows, ncol), ncol)))
+    G, g, Sw, M = u(held[0]), u(held[1]), u(held[2]), u(held[3])
+    small = (np.zeros((dx, dx)), np.zeros((du, du)), np.zeros((du, du)), np.zeros((du, du)), np.zeros((dx, dx)),
+             np.empty((dx, dx)), np.empty((dx, dx)), np.empty(dx), np.empty((d, dx)))
+    Lq, Lp, Wpi, Ruu_inv, Rww_inv = u(small[0]), u(small[1]), u(small[2]), u(small[3]), u(small[4])
+    LqRi, R_next, dv_next, cross = u(small[5]), u(small[6]), u(small[7]), u(small[8])
+    message = (A_T.copy(), r_T.copy())
+    R, dv = u(message[0]), u(message[1])  # the message from x_{t+1}: R x = dv (+ noise)
     for t in range(T - 1, -1, -1):
         noise_root_into(Q[t], Lq)
         if cholesky_into(Sp[t], Lp, 0) != 0:
@@ -1001,10 +1012,10 @@ def information_backward_into(F, c, Q, Kp, kp, Sp, A, r, A_T, r_T, W0, w0, mean,
     _upper_inverse(R0[:dx, :dx], R0_inv)
     s[:] = mv(R0_inv, R0[:dx, dx])
     S[:] = symmetrize(mmt(R0_inv, R0_inv))
-    cross = np.empty((d, dx))
     for t in range(T):  # tau_t = [x; K x + k + N(0, Sigma_pi)], x_{t+1} = G tau + g + N(0, Sw)
         condition_on_prior_into(s, S, K[t], k[t], Spi[t], mean[t], cov[t])
         affine_moments_into(G[t], g[t], Sw[t], mean[t], cov[t], s, S, cross)
+    _hold((held, small, message))
     return 0
 
 
@@ -1729,10 +1740,8 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
     eigen-root) or -(1 + the step) whose features are not finite or of the wrong shape (0: fine); python:
     call the :func:`python_functions` block's Python h (h_T) instead."""
     h, h_T = _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
-    # the arguments (held by the caller) as unmanaged aliases: their per-step views cost no reference counts
     out = np.empty(mean.shape[0])
-    info = _expected_costs_into(h, h_T, on_state, dx, _unmanaged(E), _unmanaged(target), _unmanaged(mean),
-                                _unmanaged(cov), _unmanaged(xi), _unmanaged(w_m), _unmanaged(w_c), python, out)
+    info = _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python, out)
     return out, info
 
 
@@ -1741,20 +1750,23 @@ def _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_
     """:func:`_expected_costs` into out [S] (h, h_T: the model functions): info."""
     S, d = mean.shape
     n = xi.shape[0]
-    L, X = np.zeros((d, d)), np.empty((n, d))
-    Xx, U = np.empty((n, dx)), np.empty((n, d - dx))
     r = E.shape[1]
-    Y, mu_y = np.empty((n, r)), np.empty(r)
+    # the arguments (held by the caller) and the work space (held to the end by _hold) as unmanaged aliases
+    u = _unmanaged
+    E, target, mean, cov, xi, w_m, w_c, out = u(E), u(target), u(mean), u(cov), u(xi), u(w_m), u(w_c), u(out)
+    held = (np.zeros((d, d)), np.empty((n, d)), np.empty((n, dx)), np.empty((n, d - dx)), np.empty((n, r)),
+            np.empty(r))
+    L, X, Xx, U, Y, mu_y = u(held[0]), u(held[1]), u(held[2]), u(held[3]), u(held[4]), u(held[5])
     for s in range(S):
         cs, ms = cov[s], mean[s]
         if cholesky_into(cs, L, 0) != 0:
             return s + 1
         points_into(ms, L, xi, X, True)
-        if on_state:
-            Z = _state(h_T, python, s, X)
+        if on_state:  # a Python function gets the managed buffers (an ordinary array), a compiled one the aliases
+            Z = _state(h_T, python, s, held[1] if python else X)
         else:
             _split_into(X, Xx, U, 0, dx)
-            Z = _stage(h, python, 1, s, Xx, U)
+            Z = _stage(h, python, 1, s, held[2] if python else Xx, held[3] if python else U)
         if not _shape_ok(Z, n, E.shape[2]):
             return -(s + 1)
         times_transpose_into(Z, 0, E[s], Y)
@@ -1777,6 +1789,7 @@ def _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_
                 q += e * e
             c += w_c[i] * q
         out[s] = c
+    _hold(held)
     return 0
 
 
