@@ -122,7 +122,7 @@ class Posterior(NamedTuple):
     @property
     def total_cost(self) -> float:
         """Expected cost of the whole trajectory under the posterior."""
-        return float(np.sum(self.expected_cost))
+        return float(self.expected_cost.sum())
 
     def policy(self) -> LinearGaussianPolicy:
         """The posterior controller p(u_t | x_t): K_t = Sigma_ux Sigma_xx^-1, k_t, Sigma_pi,t (the default

@@ -347,10 +347,12 @@ def symmetric_definite(S, tol):
                 asym = max(asym, abs(S[t, i, j] - S[t, j, i]))
     if asym > tol * scale:
         return scale, asym, False
-    L = np.zeros((n, n))
+    held = np.zeros((n, n))
+    S, L = _unmanaged(S), _unmanaged(held)  # no reference counts per step (held to the end by _hold)
     for t in range(N):
         if cholesky_into(S[t], L, 0) != 0:
             return scale, asym, False
+    _hold((held,))
     return scale, asym, True
 
 
@@ -378,11 +380,13 @@ def whitening_stack(S):
     1 + the first step whose S_t is not positive definite (0: none)."""
     T, n = S.shape[0], S.shape[1]
     W = np.zeros((T, n, n))
-    L = np.zeros((n, n))
+    held = np.zeros((n, n))
+    S, L, W_t = _unmanaged(S), _unmanaged(held), _unmanaged(W)  # no reference counts per step
     for t in range(T):
         if cholesky_into(S[t], L, 0) != 0:
             return W, t + 1
-        _lower_inverse(L, W[t])
+        _lower_inverse(L, W_t[t])
+    _hold((held,))
     return W, 0
 
 
