@@ -32,17 +32,17 @@ def test_ci_runs_the_readme_test_command():
 
 def test_the_multi_start_figures_without_the_polish_are_what_the_fits_give():
     """The README's best of 8 against start 0 without the polish (``benchmarks/multistart.py``, the default
-    spread, seeds 0-2): the pendulum's range and start 0 (0.1 s a fit), and the double cart-pole's start 0."""
+    spread, seeds 0-2): each task's range of the best over the seeds and its start 0 (a pendulum fit takes
+    0.1 s, a double cart-pole one ~2 s)."""
     import i2c_fg as i2c
 
     text = " ".join(README.split())
-    quoted = re.search(r"seed: [\d.]+-[\d.]+ against ([\d.]+) on the double cart-pole, ([\d,]+)-([\d,]+) against "
-                       r"([\d,]+) on the pendulum \(seeds 0-2", text).groups()
-    double_start0, low, high, start0 = (float(q.replace(",", "")) for q in quoted)
-    pendulum = i2c.tasks.make("pendulum")
-    fits = [i2c.I2C(pendulum, starts=8, seed=seed).fit(polish=0).starts for seed in range(3)]
-    best = [starts.rollout_cost[starts.best] for starts in fits]
-    assert (round(min(best)), round(max(best))) == (low, high)
-    assert {round(starts.rollout_cost[0]) for starts in fits} == {start0}
-    double = i2c.I2C(i2c.tasks.make("double_cartpole")).fit(polish=0)
-    assert round(double.history.rollout_cost[-1], 2) == double_start0
+    quoted = re.search(r"seed: ([\d.]+)-([\d.]+) against ([\d.]+) on the double cart-pole, ([\d,]+)-([\d,]+) "
+                       r"against ([\d,]+) on the pendulum \(seeds 0-2", text).groups()
+    numbers = [float(q.replace(",", "")) for q in quoted]
+    for name, (low, high, start0), digits in (("double_cartpole", numbers[:3], 2), ("pendulum", numbers[3:], 0)):
+        task = i2c.tasks.make(name)
+        fits = [i2c.I2C(task, starts=8, seed=seed).fit(polish=0).starts for seed in range(3)]
+        best = [starts.rollout_cost[starts.best] for starts in fits]
+        assert (round(min(best), digits), round(max(best), digits)) == (low, high), name
+        assert {round(starts.rollout_cost[0], digits) for starts in fits} == {start0}, name
