@@ -363,9 +363,10 @@ def chain_features(x, u):
     out = np.empty((N, 3 * n + 3))
     for s in range(N):
         out[s, 0] = x[s, 0]
-        for i in range(n):
-            out[s, 1 + 2 * i] = np.sin(x[s, 1 + i])
-            out[s, 2 + 2 * i] = np.cos(x[s, 1 + i])
+        for i in range(n):  # the angle read once: one sincos (a store to out between two reads of x prevents it)
+            theta = x[s, 1 + i]
+            out[s, 1 + 2 * i] = np.sin(theta)
+            out[s, 2 + 2 * i] = np.cos(theta)
         for j in range(n + 1):
             out[s, 1 + 2 * n + j] = x[s, n + 1 + j]
         out[s, 3 * n + 2] = u[s, 0]
@@ -380,9 +381,10 @@ def chain_terminal_features(x):
     out = np.empty((N, 3 * n + 2))
     for s in range(N):
         out[s, 0] = x[s, 0]
-        for i in range(n):
-            out[s, 1 + 2 * i] = np.sin(x[s, 1 + i])
-            out[s, 2 + 2 * i] = np.cos(x[s, 1 + i])
+        for i in range(n):  # the angle read once: one sincos (a store to out between two reads of x prevents it)
+            theta = x[s, 1 + i]
+            out[s, 1 + 2 * i] = np.sin(theta)
+            out[s, 2 + 2 * i] = np.cos(theta)
         for j in range(n + 1):
             out[s, 1 + 2 * n + j] = x[s, n + 1 + j]
     return out
