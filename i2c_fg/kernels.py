@@ -1397,13 +1397,13 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
             stage_cost, terminal_cost = np.zeros(T), np.zeros(1)
             # the expected costs of the compiled cost functions (an affine or a Python cost's are the caller's)
             if r == 0 or not (py_h or stage_affine) and _expected_costs_into(
-                    h, h_T, False, dx, E, y_star, sm_mean[b], sm_cov[b], xi, w_m, w_c, False, stage_cost) == 0:
+                    h, h_T, False, dx, E, y_star, sm_mean[b], sm_cov[b], xi, w_m, w_c, stage_cost) == 0:
                 costed[b, 0] = True
                 for t in range(T):
                     expected[b, t] += stage_cost[t]
             if rT == 0 or not (py_h_T or term_affine) and _expected_costs_into(
                     h, h_T, True, dx, E_T.reshape(1, rT, E_T.shape[1]), y_T.reshape(1, rT), sm_s[b].reshape(1, dx),
-                    sm_S[b].reshape(1, dx, dx), xi_x, w_m_x, w_c_x, False, terminal_cost) == 0:
+                    sm_S[b].reshape(1, dx, dx), xi_x, w_m_x, w_c_x, terminal_cost) == 0:
                 costed[b, 1] = True
                 expected[b, T] += terminal_cost[0]
     return ((prior_mean, prior_cov, filt_mean, filt_cov, pred_mean, pred_cov, cross, m, P),
@@ -1737,20 +1737,20 @@ def affine_rollouts(f, h, h_T, x0, xbar, ubar, K, k, alphas, low, high, clip, Z,
                                        bool(clip), Z, W, z_T, W_T, bool(stage_costs), py_f, py_h, py_h_T)
 
 
-def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python):
+def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w_c):
     """E ||y*_t - E_t h(v)||^2 = ||y*_t - mu_t||^2 + tr S_t under v ~ N(mean_t, cov_t) for a cost family's
     steps (h(x, u) of tau = [x (dx); u], or h_T(x) when ``on_state``), streamed step by step: (costs [S],
     info) with info = 1 + the first step whose cov is not positive definite (the caller takes an
-    eigen-root) or -(1 + the step) whose features are not finite or of the wrong shape (0: fine); python:
-    call the :func:`python_functions` block's Python h (h_T) instead."""
+    eigen-root) or -(1 + the step) whose features are not finite or of the wrong shape (0: fine). A Python
+    cost's expected values are the posterior's (:func:`i2c_fg.estep`'s batched path), not these."""
     h, h_T = _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
     out = np.empty(mean.shape[0])
-    info = _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python, out)
+    info = _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, out)
     return out, info
 
 
 @_jit
-def _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, python, out):
+def _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, out):
     """:func:`_expected_costs` into out [S] (h, h_T: the model functions): info."""
     S, d = mean.shape
     n = xi.shape[0]
@@ -1766,11 +1766,11 @@ def _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_
         if cholesky_into(cs, L, 0) != 0:
             return s + 1
         points_into(ms, L, xi, X, True)
-        if on_state:  # a Python function gets the managed buffers (an ordinary array), a compiled one the aliases
-            Z = _state(h_T, python, s, held[1] if python else X)
+        if on_state:  # compiled functions: they get the aliases (and return before the buffers could go)
+            Z = h_T(X)
         else:
             _split_into(X, Xx, U, 0, dx)
-            Z = _stage(h, python, 1, s, held[2] if python else Xx, held[3] if python else U)
+            Z = h(Xx, U)
         if not _shape_ok(Z, n, E.shape[2]):
             return -(s + 1)
         times_transpose_into(Z, 0, E[s], Y)
@@ -1802,18 +1802,17 @@ def _compiled_expected_costs():
     a1, a2, a3, _ = _inputs()
     f = g = types.int64  # the model functions' addresses (_function_at)
     b = types.boolean
-    signature = types.Tuple((types.float64[::1], types.int64))(f, g, b, types.int64, a3, a2, a2, a3, a2, a1, a1, b)
+    signature = types.Tuple((types.float64[::1], types.int64))(f, g, b, types.int64, a3, a2, a2, a3, a2, a1, a1)
     return nb.njit(signature, cache=True)(_expected_costs)
 
 
-def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m, w_c, python: bool = False):
+def expected_costs(h, on_state: bool, dim_x: int, E, target, mean, cov, xi, w_m, w_c):
     """Run the compiled :func:`_expected_costs` for a compiled stage h(x, u) (or terminal h_T(x) when
-    ``on_state``), or with ``python`` (h None) the :func:`python_functions` block's Python one."""
+    ``on_state``)."""
     none_stage, none_state = _no_functions()
-    h = (none_state if on_state else none_stage) if h is None else h
     stage, state = (none_stage, h) if on_state else (h, none_state)
     return _compiled_expected_costs()(_address(stage, STAGE_SIGNATURE), _address(state, STATE_SIGNATURE), on_state,
-                                      dim_x, E, target, mean, cov, xi, w_m, w_c, bool(python))
+                                      dim_x, E, target, mean, cov, xi, w_m, w_c)
 
 
 def _sweep_signature():
