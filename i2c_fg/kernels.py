@@ -824,10 +824,8 @@ def whitened_rows_into(H, target, b, cov, noise, steps, A, r, col, A_T, r_T, col
     t = T. Returns 1 + the first step index s whose covariance is not positive definite (0: none)."""
     S, m, n = H.shape
     T, dx = A.shape[0], A_T.shape[1]
-    C = np.empty((m, m))
-    L = np.zeros((m, m))
-    WH = np.empty((m, n))
-    Wr = np.empty(m)
+    held = (np.empty((m, m)), np.zeros((m, m)), np.empty((m, n)), np.empty(m))  # to the end (_hold)
+    C, L, WH, Wr = _unmanaged(held[0]), _unmanaged(held[1]), _unmanaged(held[2]), _unmanaged(held[3])
     for s in range(S):
         e = 0 if noise.shape[0] == 1 else s
         for i in range(m):
@@ -857,6 +855,7 @@ def whitened_rows_into(H, target, b, cov, noise, steps, A, r, col, A_T, r_T, col
                 for c in range(dx):
                     A_T[col_T + i, c] = WH[i, c]
                 r_T[col_T + i] = Wr[i]
+    _hold(held)
     return 0
 
 
