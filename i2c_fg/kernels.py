@@ -535,11 +535,37 @@ def points_into(m, L, xi, X, lower):
 @_jit
 def times_transpose_into(Z, first, E, Y):
     """Y = Z_n E^T for the n = Y.shape[0] rows of Z [N, k] from row ``first`` on and E [r, k] into Y [n, r]
-    (the cost rows of the features)."""
+    (the cost rows of the features).
+
+    A sparse E (at most half its entries nonzero: the whitener of a diagonal weight has one per row) is
+    applied entry by entry, each of Y's columns a sum over E's nonzeros in the order of the dense product
+    (the zero terms left out change no sum: bit for bit the dense result) when Z's rows are finite; with a
+    non-finite entry the dense product runs, so that it spreads as it would (inf x 0 = NaN)."""
     n, r = Y.shape
+    k = Z.shape[1]
     if n >= BLAS_POINTS:
         Y[:] = np.dot(np.ascontiguousarray(Z[first:first + n]), np.ascontiguousarray(E.T))
         return
+    nonzero = 0
+    for p in range(r):
+        for q in range(k):
+            nonzero += E[p, q] != 0.0
+    if 2 * nonzero <= r * k:
+        finite = True
+        for i in range(n):
+            for q in range(k):
+                finite &= abs(Z[first + i, q]) < math.inf
+        if finite:  # column by column: independent products along the points, where the dense sums are serial
+            for i in range(n):
+                for p in range(r):
+                    Y[i, p] = 0.0
+            for p in range(r):
+                for q in range(k):
+                    e = E[p, q]
+                    if e != 0.0:
+                        for i in range(n):
+                            Y[i, p] += Z[first + i, q] * e
+            return
     for i in range(n):
         for p in range(r):
             acc = 0.0

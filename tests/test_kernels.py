@@ -443,6 +443,37 @@ def test_point_kernels_on_either_side_of_the_blas_size_equal_numpy(n):
     assert not kernels.weighted_moments(L, xi, Y, w, w)[3]
 
 
+def test_cost_rows_of_a_sparse_whitener_are_the_dense_product_bit_for_bit():
+    """times_transpose_into applies a sparse E (a diagonal weight's whitener: one nonzero per row) entry by
+    entry: bit for bit the dense product's sums (here summed in Python in the dense order), and with a
+    non-finite feature the dense product's NaN spreading (inf x 0) even through E's zero entries."""
+    rng = np.random.default_rng(7)
+    n, k = 14, 9
+    Z = rng.standard_normal((n + 3, k))
+    E = i2c.gaussian.whitener(np.diag(rng.uniform(0.1, 2.0, k))).E
+    E[2, np.flatnonzero(E[2] == 0.0)[0]] = 0.3  # two nonzeros in a row
+    assert np.count_nonzero(E) <= E.size // 2
+
+    def dense(first):
+        out = np.empty((n, k))
+        for i in range(n):
+            for p in range(k):
+                acc = 0.0
+                for q in range(k):
+                    acc += float(Z[first + i, q]) * float(E[p, q])
+                out[i, p] = acc
+        return out
+
+    for first in (0, 3):
+        Y = np.empty((n, k))
+        kernels.times_transpose_into(Z, first, E, Y)
+        assert np.array_equal(Y, dense(first))
+    Z[4, 0] = np.inf
+    kernels.times_transpose_into(Z, 0, E, Y)
+    assert np.array_equal(Y, dense(0), equal_nan=True)
+    assert np.isnan(Y[4]).sum() == k - np.count_nonzero(E[:, 0]) and np.isfinite(np.delete(Y, 4, axis=0)).all()
+
+
 @pytest.mark.parametrize("backend", [i2c.Cubature(), i2c.Unscented(), i2c.GaussHermite(degree=3)])
 def test_sparse_unit_points_give_the_dense_formulas(backend):
     """The point kernels skip the unit points' zero coordinates (a cubature point has one non-zero): the
