@@ -39,6 +39,11 @@ from numba.core.types.function_type import WrapperAddressProtocol
 from numba.experimental.function_type import _get_wrapper_address
 from numba.extending import intrinsic, typeof_impl
 
+from ._callbacks import ShapeError  # noqa: F401  (raised by the Python model functions' calls)
+from ._callbacks import current as _python
+from ._callbacks import stage as _stage
+from ._callbacks import state as _state
+
 #: Compiled model functions of (x, u): dynamics f(x, u) and stage features h(x, u).
 STAGE_SIGNATURE = types.float64[:, ::1](types.float64[:, ::1], types.float64[:, ::1])
 #: Compiled model functions of x alone: terminal features h_T(x).
@@ -540,21 +545,38 @@ def times_transpose_into(Z, first, E, Y):
     A sparse E (at most half its entries nonzero: the whitener of a diagonal weight has one per row) is
     applied entry by entry, each of Y's columns a sum over E's nonzeros in the order of the dense product
     (the zero terms left out change no sum: bit for bit the dense result) when Z's rows are finite; with a
-    non-finite entry the dense product runs, so that it spreads as it would (inf x 0 = NaN)."""
+    non-finite entry the dense product runs, so that it spreads as it would (inf x 0 = NaN). From
+    BLAS_POINTS points on, the dense product is BLAS's (its own order of summation) and a sparse E's goes
+    row by row over a list of E's nonzeros."""
     n, r = Y.shape
     k = Z.shape[1]
-    if n >= BLAS_POINTS:
-        Y[:] = np.dot(np.ascontiguousarray(Z[first:first + n]), np.ascontiguousarray(E.T))
-        return
     nonzero = 0
     for p in range(r):
         for q in range(k):
             nonzero += E[p, q] != 0.0
+    finite = True
     if 2 * nonzero <= r * k:
-        finite = True
         for i in range(n):
             for q in range(k):
                 finite &= abs(Z[first + i, q]) < math.inf
+    if n >= BLAS_POINTS:
+        if 2 * nonzero > r * k or not finite:
+            np.dot(Z[first:first + n], np.ascontiguousarray(E.T), Y)
+            return
+        at, of, value = np.empty(nonzero, np.int64), np.empty(nonzero, np.int64), np.empty(nonzero)
+        j = 0
+        for p in range(r):
+            for q in range(k):
+                if E[p, q] != 0.0:
+                    at[j], of[j], value[j] = p, q, E[p, q]
+                    j += 1
+        for i in range(n):
+            for p in range(r):
+                Y[i, p] = 0.0
+            for j in range(nonzero):
+                Y[i, at[j]] += Z[first + i, of[j]] * value[j]
+        return
+    if 2 * nonzero <= r * k:
         if finite:  # column by column: independent products along the points, where the dense sums are serial
             for i in range(n):
                 for p in range(r):
@@ -593,28 +615,33 @@ def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
     """mu [dy], S [dy, dy] and G = sum w_c xi_i (y_i - mu)^T [d, dy] from the unit points xi [n, d] and
     the images Y of their points (its n rows from row ``first`` on; e [dy]: work space): finite. G is the
     cross-covariance in the root's coordinates, Cov(x, y) = R G for the points m + R xi_i whatever the root
-    R; the unit points' zero coordinates are skipped (O(n dy) for cubature, not O(n d dy))."""
+    R; the unit points' zero coordinates are skipped (O(n dy) for cubature, not O(n d dy)). A non-finite
+    y_i makes mu non-finite whatever its weight (inf x 0 = NaN): finite is mu's (False also when the mean
+    overflows, whose covariance would)."""
     n, d = xi.shape
     dy = Y.shape[1]
     if n >= BLAS_POINTS:
-        Yn = np.ascontiguousarray(Y[first:first + n])
+        Yn = Y[first:first + n]
         mu[:] = np.dot(w_m, Yn)
-        Yc = Yn - mu
-        Wy = Yc * w_c.reshape(n, 1)
-        S[:] = np.dot(Wy.T, Yc)  # BLAS takes the transposes as they are (a copy of each cost ~40 % more)
+        Yc, Wy = np.empty((n, dy)), np.empty((n, dy))
+        for i in range(n):  # one pass: the residuals and the weighted ones
+            w = w_c[i]
+            for a in range(dy):
+                e = Yn[i, a] - mu[a]
+                Yc[i, a] = e
+                Wy[i, a] = e * w
+        np.dot(Wy.T, Yc, S)  # BLAS takes the transposes as they are (a copy of each cost ~40 % more)
         for a in range(dy):
             for b in range(a):
                 S[a, b] = S[b, a] = 0.5 * (S[a, b] + S[b, a])
-        G[:] = np.dot(xi.T, Wy)
-        return math.isfinite(np.sum(Yn))
+        np.dot(xi.T, Wy, G)
+        return _finite(mu)
     mu[:] = 0.0
     S[:] = 0.0
     G[:] = 0.0
-    total = 0.0
     for i in range(n):
         for a in range(dy):
             mu[a] += w_m[i] * Y[first + i, a]
-            total += Y[first + i, a]
     for i in range(n):
         w = w_c[i]
         for a in range(dy):
@@ -632,7 +659,16 @@ def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
     for a in range(dy):  # the upper triangle's sums, as the triangle alone would give them
         for b in range(a):
             S[a, b] = S[b, a]
-    return math.isfinite(total)
+    return _finite(mu)
+
+
+@_jit_inline
+def _finite(v):
+    """Every entry of the vector v is finite."""
+    finite = True
+    for a in range(v.shape[0]):
+        finite &= abs(v[a]) < math.inf
+    return finite
 
 
 @_jit_inline
@@ -1248,7 +1284,8 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
                    expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten,
                    E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition,
                    roll, x_r0, K_r, k_r,
-                   dyn_affine, stage_affine, term_affine, py_f, py_h, py_h_T, smooth, W0, w0):
+                   dyn_affine, stage_affine, term_affine, py_f, py_h, py_h_T, smooth, W0, w0, Xs_all, Us_all, Xd_all,
+                   Ud_all):
     """The forward sweeps of :func:`i2c_fg.estep.forward` for B graphs of the standard shape that share every
     family but x_0's prior, the control prior and alpha, side by side: f and h are called once per step on
     the stacked points of every start (B = 1: one sweep; h_T once per start). Per graph: x_0's prior (m0 [B, dx],
@@ -1336,10 +1373,9 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
     zero_r, zero_rr, zero_xx = np.zeros(r), np.zeros((r, r)), np.zeros((dx, dx))
     noise_y = np.empty((B, r, r))
     K_e, k_e, S_e, delta_e = np.empty((du, dx)), np.empty(du), np.empty((du, du)), np.empty(du)  # expert's Gaussian
-    # the stacked points of every start (the stage cost's; the dynamics', with a rollout's row each): the
+    # Xs_all [B n, dx], Us_all [B n, du], Xd_all [B (n + 1), dx], Ud_all [B (n + 1), du]: the stacked points
+    # of every start (the stage cost's; the dynamics', with a rollout's row each), the caller's arrays: the
     # model functions are called on their leading rows (work space: a function keeps no reference to them)
-    Xs_all, Us_all = np.empty((B * n, dx)), np.empty((B * n, du))
-    Xd_all, Ud_all = np.empty((B * (n + 1), dx)), np.empty((B * (n + 1), du))
     Xw = np.empty((n, d))  # one start's points
     have_Lp = np.zeros(B, dtype=np.bool_)
     for b in range(B):
@@ -1365,7 +1401,7 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
             else:
                 XT = np.empty((xi_x.shape[0], dx))
                 points_into(m[b], Lp[b], xi_x, XT, True)
-                Z = _state(h_T, py_h_T, T, XT)
+                Z = _state(h_T, py_h_T, T, XT.shape[0], XT)
                 if not _shape_ok(Z, XT.shape[0], E_T.shape[1]):
                     status[b], step[b] = 8, T
                     continue
@@ -1444,8 +1480,9 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
     (:func:`_unmanaged`), so that the views and the kernels' arguments cost no reference counts (numba's are
     atomic, ~5 ns each way: measured at ~108 per step, a third of the pendulum's sweep). The aliases are
     taken here, of arguments: the caller's tuples hold the managed arrays until this call returns. A Python
-    model function gets the managed buffers, so that what it is handed is an ordinary array (a compiled one
-    gets the aliases: it returns before the buffers could go)."""
+    model function gets the managed point buffers, which came from Python (:func:`run_forward_sweep`), so
+    that they go back as those arrays (:func:`_call_back` slices them); a compiled one gets the aliases (it
+    returns before the buffers could go)."""
     u = _unmanaged
     (Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, xi, w_m, w_c, K_r,
      k_r) = inputs
@@ -1497,7 +1534,7 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
                 first[b] = rows
                 rows += n
         if stage_points and rows > 0:
-            Z = _stage(h, py_h, 1, t, Xs_m[:rows] if py_h else Xs_all[:rows], Us_m[:rows] if py_h else Us_all[:rows])
+            Z = _stage(h, py_h, 1, t, rows, Xs_m if py_h else Xs_all, Us_m if py_h else Us_all)
             if not _shape_ok(Z, rows, E.shape[2]):
                 _fail_all(status, step, 8, t)
         rows = 0
@@ -1554,7 +1591,7 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
         for i in range(rows):
             for j in range(du):
                 Ud[i, j] = min(max(Ud[i, j], low[j]), high[j])
-        Y = _stage(f, py_f, 0, t, Xd_m[:rows] if py_f else Xd, Ud_m[:rows] if py_f else Ud)
+        Y = _stage(f, py_f, 0, t, rows, Xd_m if py_f else Xd_all, Ud_m if py_f else Ud_all)
         if not _shape_ok(Y, rows, dx):
             _fail_all(status, step, 9, t)
         for b in range(B):  # the dynamics' moments and the prediction
@@ -1708,7 +1745,7 @@ def _affine_rollouts(f_at, h_at, h_T_at, x0, xbar, ubar, K, k, alphas, low, high
                 applied[a, i] = min(max(s, low[i]), high[i])
         us[:, t] = u
         if stage_costs:
-            z = _stage(h, py_h, 1, t, x, u)
+            z = _stage(h, py_h, 1, t, n, x, u)
             if not _shape_ok(z, n, dz):
                 return xs, us, costs, 2, t
             for a in range(n):
@@ -1718,13 +1755,13 @@ def _affine_rollouts(f_at, h_at, h_T_at, x0, xbar, ubar, K, k, alphas, low, high
                     for q in range(dz):
                         c += e * W[t, p, q] * (Z[t, q] - z[a, q])
                 costs[a] += c
-        x = _stage(f, py_f, 0, t, x, applied)
+        x = _stage(f, py_f, 0, t, n, x, applied)
         if not _shape_ok(x, n, dx):
             return xs, us, costs, 1, t
         xs[:, t + 1] = x
     m = z_T.shape[0]
     if m > 0:
-        z = _state(h_T, py_h_T, T, x)
+        z = _state(h_T, py_h_T, T, n, x)
         if not _shape_ok(z, n, m):
             return xs, us, costs, 3, T
         for a in range(n):
@@ -1800,12 +1837,10 @@ def _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_
             return -(s + 1)
         times_transpose_into(Z, 0, E[s], Y)
         mu_y[:] = 0.0
-        total = 0.0
         for i in range(n):
             for a in range(r):
                 mu_y[a] += w_m[i] * Y[i, a]
-                total += Y[i, a]
-        if not math.isfinite(total):
+        if not _finite(mu_y):  # a non-finite feature makes its mean non-finite (:func:`weighted_moments_into`)
             return -(s + 1)
         c = 0.0  # |y* - mu|^2 + tr S, tr S = sum_i w_c,i |y_i - mu|^2 (no S, no cross-covariance)
         for a in range(r):
@@ -1845,11 +1880,12 @@ def _sweep_signature():
     flags = _inputs(types.boolean)[0]
     f = g = types.int64  # the model functions' addresses (_function_at)
     b = types.boolean
+    w2 = types.float64[:, ::1]  # the stacked points' buffers (written)
     return (f, f, g, a2, a3, a3, a3, a2, a1, a1,
             flags, a4, a3, a4, a3, a4, a3, a4,
             a3, a2, a2, a1, a1, a2, a1, a1, a2, a1, a1, b,
             b, a2, a4, a3,
-            b, b, b, b, b, b, b, a3, a2)
+            b, b, b, b, b, b, b, a3, a2, w2, w2, w2, w2)
 
 
 @functools.cache
@@ -1934,54 +1970,11 @@ def _compiled_function(fn, signature) -> CompiledFunction:
 #
 # A user's numpy f, h, h_T run inside the compiled sweeps: the sweeps call :func:`_stage` / :func:`_state`,
 # which either call the compiled model function or, for a Python one, leave nopython mode (``numba.objmode``,
-# ~2 us a call) to call the function of the current thread's :func:`python_functions` block. These are
-# direct calls (not numba first-class function calls), so whatever the user's function raises propagates
-# out of the compiled call as usual; signals are held back for the block (see there).
-
-_python = threading.local()
-
-
-class ShapeError(ValueError):
-    """A Python model function returned an array of the wrong shape: ``slot`` (0 f, 1 h, 2 h_T), time step
-    ``t``, ``shape`` and ``expected``."""
-
-    def __init__(self, slot: int, t: int, shape, expected) -> None:
-        super().__init__(f"{('f(x, u)', 'h(x, u)', 'h_T(x)')[slot]} returned shape {list(shape)} for "
-                         f"{expected[0]} points, expected {list(expected)} (time step {t})")
-        self.slot, self.t, self.shape, self.expected = slot, t, tuple(shape), tuple(expected)
-
-
-def _call_back(slot: int, t: int, *args):
-    fn, width = _python.functions[slot]
-    try:
-        y = np.ascontiguousarray(fn(*args), dtype=np.float64)
-    except Exception as error:  # the user's: its own type, with where it happened
-        error.add_note(f"(raised by {('f(x, u)', 'h(x, u)', 'h_T(x)')[slot]} at time step {t})")
-        raise
-    if y.shape != (args[0].shape[0], width):
-        raise ShapeError(slot, t, y.shape, (args[0].shape[0], width))
-    return y
-
-
-@nb.njit(cache=True)  # no nogil: the Python branch needs the GIL
-def _stage(fn, python, slot, t, x, u):
-    """fn(x, u), or the block's Python function ``slot`` when ``python``."""
-    if python:
-        with nb.objmode(y="float64[:, ::1]"):
-            y = _call_back(slot, t, x, u)
-        return y
-    return fn(x, u)
-
-
-@nb.njit(cache=True)
-def _state(fn, python, t, x):
-    """fn(x), or the block's Python h_T when ``python``."""
-    if python:
-        with nb.objmode(y="float64[:, ::1]"):
-            y = _call_back(2, t, x)
-        return y
-    return fn(x)
-
+# ~1.4 us a call with a trivial function) to call the function of the current thread's
+# :func:`python_functions` block. These are direct calls (not numba first-class function calls), so whatever
+# the user's function raises propagates out of the compiled call as usual; signals are held back for the
+# block (see there). They live in the small module :mod:`i2c_fg._callbacks`: numba copies a pickle with the
+# source of the object-mode block's module on every entry, ~2 us a call from this one (measured).
 
 @_jit
 def _shape_ok(y, n, width):
@@ -2029,6 +2022,8 @@ def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
     py_f, py_h, py_h_T = (bool(p) for p in python)
     roll = rollout is not None
     B, dx, du = m0.shape[0], Q.shape[1], kc.shape[2]
+    n = xi.shape[0]  # the stacked points' buffers, allocated here: a Python model gets views of them
+    points = (np.empty((B * n, dx)), np.empty((B * n, du)), np.empty((B * (n + 1), dx)), np.empty((B * (n + 1), du)))
     x_r0, K_r, k_r = ((np.zeros((B, dx)), np.zeros((B, 0, du, dx)), np.zeros((B, 0, du))) if rollout is None
                       else rollout)
     W0, w0 = (np.zeros((B, dx, dx)), np.zeros((B, dx))) if smooth is None else smooth
@@ -2038,4 +2033,4 @@ def run_forward_sweep(f, h, h_T, m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
         _address(none_state if h_T is None else h_T, STATE_SIGNATURE), m0, P0, Q, F, c, low, high, expert, Kc, kc, Sc,
         mu_ol, S_ol, state_mean, whiten, E, y_star, E_T, y_T, alpha, xi, w_m, w_c, xi_x, w_m_x, w_c_x, condition, roll,
         x_r0, K_r, k_r, f is None and not py_f, h is None and not py_h, h_T is None and not py_h_T, py_f, py_h, py_h_T,
-        smooth is not None, W0, w0)
+        smooth is not None, W0, w0, *points)

@@ -14,7 +14,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "i2c_fg"
 
 #: The layer of each module (dotted name below i2c_fg; a package's entry covers its submodules).
 LAYERS = {
-    "values": ["_checks", "gaussian", "policy", "kernels"],  # kernels: compiled small dense algebra
+    "values": ["_checks", "gaussian", "policy", "kernels", "_callbacks"],  # kernels: compiled small dense algebra
     "problem": ["problem", "tasks", "rollout", "lqr"],
     "inference": ["inference"],
     "factors": ["factors"],
