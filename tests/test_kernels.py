@@ -439,7 +439,14 @@ def test_point_kernels_on_either_side_of_the_blas_size_equal_numpy(n):
     np.testing.assert_allclose(S, (w[:, None] * e).T @ e, rtol=0, atol=ROUND_OFF)
     np.testing.assert_allclose(C, (w[:, None] * (X - m)).T @ e, rtol=0, atol=ROUND_OFF)
     assert finite and np.array_equal(S, S.T)
+    E = i2c.gaussian.whitener(np.diag(rng.uniform(0.5, 2.0, 6))).E  # sparse: one nonzero per row
+    Y6 = np.empty((n, 6))
+    kernels.times_transpose_into(Z, 0, E, Y6)
+    np.testing.assert_allclose(Y6, Z @ E.T, rtol=0, atol=ROUND_OFF)
     Y[n // 2, 1] = np.nan
+    assert not kernels.weighted_moments(L, xi, Y, w, w)[3]
+    Y[n // 2, 1] = np.inf  # a non-finite image of a point of weight zero is still found
+    w[n // 2] = 0.0
     assert not kernels.weighted_moments(L, xi, Y, w, w)[3]
 
 
