@@ -2,6 +2,8 @@
 
 A module of its own, and short, on purpose: numba hands the object-mode block a pickle that holds the
 source lines of the block's module, copied on every entry (from kernels.py: 104 KB, ~2 us a call).
+numba's disk cache of the kernels that call :func:`stage` / :func:`state` checks kernels.py only: after
+editing these two, touch kernels.py (or clear ``__pycache__``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,6 @@ class ShapeError(ValueError):
 
 
 def _checked(slot: int, t: int, rows: int, y):
-    y = np.ascontiguousarray(y, dtype=np.float64)
     if y.shape != (rows, current.functions[slot][1]):
         raise ShapeError(slot, t, y.shape, (rows, current.functions[slot][1]))
     return y
@@ -36,7 +37,7 @@ def call_stage(slot: int, t: int, rows: int, x, u):
     """Function ``slot`` (0 f, 1 h) on the leading rows of x and u, sliced here: an array numba got from
     Python goes back as that object, a slice taken in compiled code as a new one (~0.3 us more, measured)."""
     try:
-        y = current.functions[slot][0](x[:rows], u[:rows])
+        y = np.ascontiguousarray(current.functions[slot][0](x[:rows], u[:rows]), dtype=np.float64)
     except Exception as error:  # the user's: its own type, with where it happened
         error.add_note(f"(raised by {NAMES[slot]} at time step {t})")
         raise
@@ -46,7 +47,7 @@ def call_stage(slot: int, t: int, rows: int, x, u):
 def call_state(t: int, rows: int, x):
     """h_T on the leading rows of x."""
     try:
-        y = current.functions[2][0](x[:rows])
+        y = np.ascontiguousarray(current.functions[2][0](x[:rows]), dtype=np.float64)
     except Exception as error:
         error.add_note(f"(raised by {NAMES[2]} at time step {t})")
         raise

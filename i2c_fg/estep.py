@@ -293,8 +293,9 @@ def _point_moments(g, mean: np.ndarray, cov: np.ndarray, rule, dim_y: int, what:
                              f"expected [{X.shape[0]}, {dim_y}]", time_step=t)
     mu_y, S_y, C_vy, finite = kernels.weighted_moments(R, xi, Y, w_m, w_c)
     if not finite:
-        raise NumericalError(f"{what} factor: function returned non-finite values at "
-                             f"{int(np.sum(~np.isfinite(Y).all(1)))} of {X.shape[0]} points", time_step=t)
+        bad = int(np.sum(~np.isfinite(Y).all(1)))
+        raise NumericalError(f"{what} factor: function returned non-finite values at {bad} of {X.shape[0]} points"
+                             if bad else f"{what} factor: the mean of the function's values overflows", time_step=t)
     return mu_y, S_y, C_vy
 
 

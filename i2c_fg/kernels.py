@@ -547,7 +547,8 @@ def times_transpose_into(Z, first, E, Y):
     (the zero terms left out change no sum: bit for bit the dense result) when Z's rows are finite; with a
     non-finite entry the dense product runs, so that it spreads as it would (inf x 0 = NaN). From
     BLAS_POINTS points on, the dense product is BLAS's (its own order of summation) and a sparse E's goes
-    row by row over a list of E's nonzeros."""
+    row by row over E's nonzeros (one per row of E: a scaled copy). Y is C-contiguous
+    (:func:`weighted_moments_into`)."""
     n, r = Y.shape
     k = Z.shape[1]
     nonzero = 0
@@ -563,18 +564,27 @@ def times_transpose_into(Z, first, E, Y):
         if 2 * nonzero > r * k or not finite:
             np.dot(Z[first:first + n], np.ascontiguousarray(E.T), Y)
             return
-        at, of, value = np.empty(nonzero, np.int64), np.empty(nonzero, np.int64), np.empty(nonzero)
-        j = 0
+        start, of, value = np.zeros(r + 1, np.int64), np.empty(nonzero, np.int64), np.empty(nonzero)
+        single = True  # one nonzero in every row of E (a diagonal weight's whitener)
         for p in range(r):
+            j = start[p]
             for q in range(k):
                 if E[p, q] != 0.0:
-                    at[j], of[j], value[j] = p, q, E[p, q]
+                    of[j], value[j] = q, E[p, q]
                     j += 1
+            start[p + 1] = j
+            single &= j - start[p] == 1
+        if single:  # a scaled permutation of the columns, at the speed of a copy
+            for i in range(n):
+                for p in range(r):
+                    Y[i, p] = 0.0 + Z[first + i, of[p]] * value[p]
+            return
         for i in range(n):
             for p in range(r):
-                Y[i, p] = 0.0
-            for j in range(nonzero):
-                Y[i, at[j]] += Z[first + i, of[j]] * value[j]
+                acc = 0.0
+                for j in range(start[p], start[p + 1]):
+                    acc += Z[first + i, of[j]] * value[j]
+                Y[i, p] = acc
         return
     if 2 * nonzero <= r * k:
         if finite:  # column by column: independent products along the points, where the dense sums are serial
@@ -617,25 +627,28 @@ def weighted_moments_into(xi, Y, first, w_m, w_c, mu, S, G, e):
     cross-covariance in the root's coordinates, Cov(x, y) = R G for the points m + R xi_i whatever the root
     R; the unit points' zero coordinates are skipped (O(n dy) for cubature, not O(n d dy)). A non-finite
     y_i makes mu non-finite whatever its weight (inf x 0 = NaN): finite is mu's (False also when the mean
-    overflows, whose covariance would)."""
+    overflows); from BLAS_POINTS on (BLAS's products) it is the residuals'. The outputs are C-contiguous
+    (as every kernel's arrays: numba's np.dot into a strided output does not compile)."""
     n, d = xi.shape
     dy = Y.shape[1]
     if n >= BLAS_POINTS:
         Yn = Y[first:first + n]
         mu[:] = np.dot(w_m, Yn)
         Yc, Wy = np.empty((n, dy)), np.empty((n, dy))
+        finite = True  # checked here, not from BLAS's mean: a BLAS may skip a point of weight zero
         for i in range(n):  # one pass: the residuals and the weighted ones
             w = w_c[i]
             for a in range(dy):
-                e = Yn[i, a] - mu[a]
-                Yc[i, a] = e
-                Wy[i, a] = e * w
+                res = Yn[i, a] - mu[a]
+                finite &= abs(res) < math.inf
+                Yc[i, a] = res
+                Wy[i, a] = res * w
         np.dot(Wy.T, Yc, S)  # BLAS takes the transposes as they are (a copy of each cost ~40 % more)
         for a in range(dy):
             for b in range(a):
                 S[a, b] = S[b, a] = 0.5 * (S[a, b] + S[b, a])
         np.dot(xi.T, Wy, G)
-        return _finite(mu)
+        return finite
     mu[:] = 0.0
     S[:] = 0.0
     G[:] = 0.0
@@ -1362,7 +1375,7 @@ def _forward_sweep(f_at, h_at, h_T_at, m0, P0, Q, F, c, low, high,
     status = np.zeros(B, dtype=np.int64)
     step = np.zeros(B, dtype=np.int64)
     log_lik = np.zeros(B)
-    # work space: the loop allocates nothing but the stacked points and the model functions' outputs
+    # work space: the loop allocates nothing but the model functions' outputs (the stacked points are the caller's)
     m, P, Lp = m0.copy(), P0.copy(), np.zeros((B, dx, dx))  # the predicted states and their Cholesky factors
     mu, C, Lc = np.empty((B, d)), np.empty((B, d, d)), np.zeros((B, d, d))  # the beliefs over tau and factors
     first = np.zeros(B, dtype=np.int64)  # each start's first row in a stacked call
@@ -1481,8 +1494,8 @@ def _sweep_steps(f, h, py_f, py_h, T, B, n, dx, du, r, condition, stage_points, 
     atomic, ~5 ns each way: measured at ~108 per step, a third of the pendulum's sweep). The aliases are
     taken here, of arguments: the caller's tuples hold the managed arrays until this call returns. A Python
     model function gets the managed point buffers, which came from Python (:func:`run_forward_sweep`), so
-    that they go back as those arrays (:func:`_call_back` slices them); a compiled one gets the aliases (it
-    returns before the buffers could go)."""
+    that they go back as those arrays (:func:`i2c_fg._callbacks.call_stage` slices them); a compiled one gets
+    the aliases (it returns before the buffers could go)."""
     u = _unmanaged
     (Q, F, c, low, high, expert, Kc, kc, Sc, mu_ol, S_ol, state_mean, whiten, E, y_star, xi, w_m, w_c, K_r,
      k_r) = inputs

@@ -443,6 +443,10 @@ def test_point_kernels_on_either_side_of_the_blas_size_equal_numpy(n):
     Y6 = np.empty((n, 6))
     kernels.times_transpose_into(Z, 0, E, Y6)
     np.testing.assert_allclose(Y6, Z @ E.T, rtol=0, atol=ROUND_OFF)
+    E[0, np.flatnonzero(E[0] == 0.0)[0]] = 0.4  # two nonzeros in a row, none in another
+    E[1] = 0.0
+    kernels.times_transpose_into(Z, 0, E, Y6)
+    np.testing.assert_allclose(Y6, Z @ E.T, rtol=0, atol=ROUND_OFF)
     Y[n // 2, 1] = np.nan
     assert not kernels.weighted_moments(L, xi, Y, w, w)[3]
     Y[n // 2, 1] = np.inf  # a non-finite image of a point of weight zero is still found
