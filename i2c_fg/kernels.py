@@ -546,47 +546,22 @@ def times_transpose_into(Z, first, E, Y):
     applied entry by entry, each of Y's columns a sum over E's nonzeros in the order of the dense product
     (the zero terms left out change no sum: bit for bit the dense result) when Z's rows are finite; with a
     non-finite entry the dense product runs, so that it spreads as it would (inf x 0 = NaN). From
-    BLAS_POINTS points on, the dense product is BLAS's (its own order of summation) and a sparse E's goes
-    row by row over E's nonzeros (one per row of E: a scaled copy). Y is C-contiguous
+    BLAS_POINTS points on, the product is BLAS's (its own order of summation). Y is C-contiguous
     (:func:`weighted_moments_into`)."""
     n, r = Y.shape
     k = Z.shape[1]
+    if n >= BLAS_POINTS:  # as fast as the sparse product would be there (measured at 16,384 points)
+        np.dot(Z[first:first + n], np.ascontiguousarray(E.T), Y)
+        return
     nonzero = 0
     for p in range(r):
         for q in range(k):
             nonzero += E[p, q] != 0.0
-    finite = True
     if 2 * nonzero <= r * k:
+        finite = True
         for i in range(n):
             for q in range(k):
                 finite &= abs(Z[first + i, q]) < math.inf
-    if n >= BLAS_POINTS:
-        if 2 * nonzero > r * k or not finite:
-            np.dot(Z[first:first + n], np.ascontiguousarray(E.T), Y)
-            return
-        start, of, value = np.zeros(r + 1, np.int64), np.empty(nonzero, np.int64), np.empty(nonzero)
-        single = True  # one nonzero in every row of E (a diagonal weight's whitener)
-        for p in range(r):
-            j = start[p]
-            for q in range(k):
-                if E[p, q] != 0.0:
-                    of[j], value[j] = q, E[p, q]
-                    j += 1
-            start[p + 1] = j
-            single &= j - start[p] == 1
-        if single:  # a scaled permutation of the columns, at the speed of a copy
-            for i in range(n):
-                for p in range(r):
-                    Y[i, p] = 0.0 + Z[first + i, of[p]] * value[p]
-            return
-        for i in range(n):
-            for p in range(r):
-                acc = 0.0
-                for j in range(start[p], start[p + 1]):
-                    acc += Z[first + i, of[j]] * value[j]
-                Y[i, p] = acc
-        return
-    if 2 * nonzero <= r * k:
         if finite:  # column by column: independent products along the points, where the dense sums are serial
             for i in range(n):
                 for p in range(r):
