@@ -211,15 +211,19 @@ def main() -> None:
                 with_h.append(f"{name} {both:.2f} ms ({both / floor:.2f}x the dynamics floor)")
     print("\nthe user's f and h alone (T calls of each on the cubature points): " + ", ".join(with_h))
     if not args.skip_gh:
-        # in a child process, so that its peak resident memory (numba's allocations included) is its own
-        child = subprocess.run([sys.executable, __file__, "--gh-child"], capture_output=True, text=True, check=True)
-        gh, peak_kib = map(float, child.stdout.split())
+        # in child processes, so that the peak resident memory (numba's allocations included) is the fit's own;
+        # twice: the first compiles what the numba cache lacks, and LLVM's memory then counts in its peak
+        (_, first_kib), (gh, peak_kib) = (
+            map(float, subprocess.run([sys.executable, __file__, "--gh-child"], capture_output=True, text=True,
+                                      check=True).stdout.split()) for _ in range(2))
+        compiled = (f" (the first child, which compiled kernels missing from the cache: {first_kib / 2**20:.3f} GB)"
+                    if first_kib > 1.2 * peak_kib else "")
         numpy_task = make_task("double_cartpole", *numpy_model("double_cartpole"))
         floor = dynamics_floor(numpy_task, 4**7, numpy_model("double_cartpole")[0], repeats=1)
         f, h, _ = compiled_model("double_cartpole")
         models = dynamics_floor(numpy_task, 4**7, f, repeats=3) + 2 * dynamics_floor(numpy_task, 4**7, h, repeats=3)
         print(f"\nGauss-Hermite(4), double cart-pole (16,384 points per step), compiled model: {gh:.3f} s per "
-              f"iteration, peak resident memory of the process {peak_kib / 2**20:.3f} GB; "
+              f"iteration, peak resident memory of the process {peak_kib / 2**20:.3f} GB{compiled}; "
               f"numpy dynamics floor {floor:.2f} s (T calls of f on all points); the compiled f and h alone "
               f"{models:.2f} s (T calls of f and 2T of h, at the forward and at the smoothed beliefs)")
     print(f"\nlinear E-step, dx = 4, du = 2, T = 1000: {1e6 * linear_per_step():.2f} us per time step")
