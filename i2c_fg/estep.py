@@ -843,10 +843,11 @@ def estep(graph: ControlGraph, backend=None, smoother: str = "information",
     return _backward(graph, backend, smoother, _forward(graph, backend, True, rollout, smoother == "information"))
 
 
-def _backward(graph: ControlGraph, backend, smoother: str, fwd: Forward) -> tuple[Posterior, Forward]:
-    """The E-step after its forward sweep: the backward pass and the posterior's expected costs."""
+def _backward(graph: ControlGraph, backend, smoother: str, fwd: Forward, given=None) -> tuple[Posterior, Forward]:
+    """The E-step after its forward sweep: the backward pass and the posterior's expected costs (``given``:
+    those a compiled sweep left, computed with a batch's others, see :func:`_posterior`)."""
     if smoother == "information" and getattr(fwd, "_smoothed", None) is not None:
-        return _posterior_of_sweep(graph, backend, fwd), fwd
+        return _posterior_of_sweep(graph, backend, fwd, given), fwd
     if smoother == "information":
         smoothed = information_smoother(graph, fwd.linearization)
     elif smoother == "gtsam":
@@ -866,12 +867,14 @@ def estep_batch(graphs, backend=None, smoother: str = "information", rollouts=No
     if smoother not in SMOOTHERS:
         raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
     out = []
-    for graph, fwd in zip(graphs, _forward_batch(graphs, backend, rollouts, smoother == "information")):
+    fwds = _forward_batch(graphs, backend, rollouts, smoother == "information")
+    given = _stacked_expected_costs(graphs, backend, fwds) if smoother == "information" else {}
+    for j, (graph, fwd) in enumerate(zip(graphs, fwds)):
         if isinstance(fwd, Exception):
             out.append(fwd)
             continue
         try:
-            out.append(_backward(graph, backend, smoother, fwd))
+            out.append(_backward(graph, backend, smoother, fwd, given.get(j)))
         except Exception as error:  # this graph's failure; the caller decides what it means
             out.append(error)
     return out
@@ -979,21 +982,34 @@ def prior_marginals(graph: ControlGraph, backend=None) -> Posterior:
                       float("nan"))
 
 
-def _posterior_of_sweep(graph: ControlGraph, backend, fwd: Forward) -> Posterior:
+def _posterior_of_sweep(graph: ControlGraph, backend, fwd: Forward, given=None) -> Posterior:
     """The posterior from the backward pass that followed the compiled sweep (``fwd._smoothed``: the
     marginals, x_T's, the posterior controller's arrays, the expected costs and the cost families they
     include): what :func:`information_smoother` and :func:`_posterior` give, from the same kernels."""
     mean, cov, s, S, K, k, Spi, expected, done = fwd._smoothed
     return _posterior(graph, backend, Smoothed(mean, cov, Gaussian._of(s, S), _policy(K, k, Spi)),
-                      fwd.log_likelihood, expected, done)
+                      fwd.log_likelihood, expected, done, given)
 
 
 def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float, expected=None,
-               done=()) -> Posterior:
+               done=(), given=None) -> Posterior:
     """The Posterior of a backward pass, the expected costs of the cost families summed in (``expected``
-    [T + 1]: those of the families in ``done``, already computed)."""
-    T, dx = graph.horizon, graph.dim_x
+    [T + 1]: those of the families in ``done``, already computed; ``given``: the others', computed with
+    other graphs' (:func:`_stacked_expected_costs`), in the order of :func:`_cost_parts`)."""
+    T = graph.horizon
     expected = np.zeros(T + 1) if expected is None else expected
+    parts = _cost_parts(graph, smoothed.mean, smoothed.cov, smoothed.terminal.mean, smoothed.terminal.cov, done)
+    for i, (family, steps, where, mean, cov) in enumerate(parts):
+        expected[where] += given[i] if given is not None else _expected_cost(family, steps, mean, cov, backend)
+    return Posterior(smoothed.mean, smoothed.cov, smoothed.terminal, expected, log_lik, graph.cost_rank,
+                     smoothed.controller)
+
+
+def _cost_parts(graph: ControlGraph, mean, cov, terminal_mean, terminal_cov, done=()):
+    """The expected costs a posterior with marginals (mean [T, d], cov [T, d, d]) and x_T's still needs:
+    (family, steps, where in ``expected`` they go, the marginals of its input there) for each cost family
+    not in ``done``, at its stage steps and then at T, in the order :func:`_posterior` sums them."""
+    T, dx = graph.horizon, graph.dim_x
     done = {id(f) for f in done}
     for family in graph.costs:
         if id(family) in done:
@@ -1001,15 +1017,52 @@ def _posterior(graph: ControlGraph, backend, smoothed: Smoothed, log_lik: float,
         _, stage, terminal = _step_split(_hashable(family.steps), T)
         if len(stage):
             every = _is_steps(family.steps, range(T))  # the marginals as they are (no copy)
-            mean, cov = (smoothed.mean, smoothed.cov) if every else (smoothed.mean[stage], smoothed.cov[stage])
-            if family.on_state:
-                mean, cov = mean[:, :dx], cov[:, :dx, :dx]
-            expected[stage] += _expected_cost(family, stage, mean, cov, backend)
+            m, P = (mean, cov) if every else (mean[stage], cov[stage])
+            yield (family, stage, stage, *((m[:, :dx], P[:, :dx, :dx]) if family.on_state else (m, P)))
         if terminal:
-            expected[T] += _expected_cost(family, (T,), smoothed.terminal.mean[None], smoothed.terminal.cov[None],
-                                          backend)[0]
-    return Posterior(smoothed.mean, smoothed.cov, smoothed.terminal, expected, log_lik, graph.cost_rank,
-                     smoothed.controller)
+            yield family, (T,), slice(T, T + 1), terminal_mean[None], terminal_cov[None]
+
+
+def _stacked_expected_costs(graphs, backend, fwds) -> dict[int, list]:
+    """The expected costs that the compiled sweeps of a batch left to Python (a numpy cost's), each cost
+    family's for every sweep in one call of its h on all their points (h is batched over rows, so each
+    sweep's costs are its own, to round-off): {sweep: its values in the order of :func:`_cost_parts`}, for
+    the sweeps that ran their backward passes and share their families with another. A family that would
+    stream stays one call per sweep; when a stacked call fails (a sweep's non-finite costs) the group is left
+    to :func:`_posterior`, whose own calls say which sweep and step."""
+    groups: dict[tuple, list] = {}
+    if backend is None:
+        return {}
+    for j, (graph, fwd) in enumerate(zip(graphs, fwds)):
+        smoothed = getattr(fwd, "_smoothed", None)
+        if smoothed is not None:
+            mean, cov, s, S, *_, done = smoothed
+            parts = list(_cost_parts(graph, mean, cov, s, S, done))
+            if parts:
+                groups.setdefault(tuple(id(part[0]) for part in parts), []).append((j, parts))
+    given: dict[int, list] = {}
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        try:
+            columns = [_stacked_expected_cost(backend, [parts[i] for _, parts in members])
+                       for i in range(len(members[0][1]))]
+        except Exception:
+            continue
+        for b, (j, _) in enumerate(members):
+            given[j] = [column[b] for column in columns]
+    return given
+
+
+def _stacked_expected_cost(backend, parts) -> list:
+    """One family's expected costs at its steps under each sweep's marginals (``parts``: one (family, steps,
+    where, mean, cov) each): in one call of h where that is what :func:`_expected_cost` would make per sweep."""
+    family, steps, _, mean, _ = parts[0]
+    rule = None if family.affine is not None else backend.rule(mean.shape[-1])
+    if rule is None or family.compiled is not None or len(parts) * len(steps) * rule[0].size > STREAM_BUDGET:
+        return [_expected_cost(family, steps, mean, cov, backend) for _, steps, _, mean, cov in parts]
+    return list(family.expected_cost(np.stack([part[3] for part in parts]), np.stack([part[4] for part in parts]),
+                                     backend))
 
 
 #: Above this many points x dimensions over a cost family's steps, its expected cost is streamed step by

@@ -1823,26 +1823,88 @@ def _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_
             Z = h(Xx, U)
         if not _shape_ok(Z, n, E.shape[2]):
             return -(s + 1)
-        times_transpose_into(Z, 0, E[s], Y)
-        mu_y[:] = 0.0
-        for i in range(n):
-            for a in range(r):
-                mu_y[a] += w_m[i] * Y[i, a]
-        if not _finite(mu_y):  # a non-finite feature makes its mean non-finite (:func:`weighted_moments_into`)
+        out[s], finite = _point_cost(Z, 0, E[s], target[s], w_m, w_c, Y, mu_y)
+        if not finite:
             return -(s + 1)
-        c = 0.0  # |y* - mu|^2 + tr S, tr S = sum_i w_c,i |y_i - mu|^2 (no S, no cross-covariance)
-        for a in range(r):
-            e = target[s, a] - mu_y[a]
-            c += e * e
-        for i in range(n):
-            q = 0.0
-            for a in range(r):
-                e = Y[i, a] - mu_y[a]
-                q += e * e
-            c += w_c[i] * q
-        out[s] = c
     _hold(held)
     return 0
+
+
+@_jit_inline
+def _point_cost(Z, first, E, target, w_m, w_c, Y, mu_y):
+    """||y* - mu||^2 + tr S of the whitened features y_i = E z_i of one step's points (Z's rows from
+    ``first`` on; Y [n, r] and mu_y [r] work space) and whether the features are finite."""
+    n, r = Y.shape
+    times_transpose_into(Z, first, E, Y)
+    mu_y[:] = 0.0
+    for i in range(n):
+        for a in range(r):
+            mu_y[a] += w_m[i] * Y[i, a]
+    if not _finite(mu_y):  # a non-finite feature makes its mean non-finite (:func:`weighted_moments_into`)
+        return np.nan, False
+    c = 0.0  # |y* - mu|^2 + tr S, tr S = sum_i w_c,i |y_i - mu|^2 (no S, no cross-covariance)
+    for a in range(r):
+        e = target[a] - mu_y[a]
+        c += e * e
+    for i in range(n):
+        q = 0.0
+        for a in range(r):
+            e = Y[i, a] - mu_y[a]
+            q += e * e
+        c += w_c[i] * q
+    return c, True
+
+
+def _marginal_points(mean, cov, xi):
+    """The rule's points of N(mean_s, cov_s) for S marginals, stacked step by step: (X [S n, d], info) with
+    info = 1 + the first step whose cov is not positive definite (0: fine)."""
+    S, d = mean.shape
+    n = xi.shape[0]
+    mean, cov, xi = _unmanaged(mean), _unmanaged(cov), _unmanaged(xi)  # the caller's: the kernels' array type
+    X, L = np.empty((S * n, d)), np.zeros((d, d))
+    for s in range(S):
+        if cholesky_into(cov[s], L, 0) != 0:
+            return X, s + 1
+        points_into(mean[s], L, xi, X[s * n:(s + 1) * n], True)
+    return X, 0
+
+
+def _point_costs(Z, E, target, w_m, w_c):
+    """||y*_s - mu_s||^2 + tr S_s of features Z [S n, z] at :func:`marginal_points`'s points, step s whitened
+    by E[s % P] and compared with target[s % P] (E [P, r, z], target [P, r]: a family's P steps; S = B P for
+    B graphs' marginals): (costs [S], info) with info = -(1 + the first step with a non-finite feature)."""
+    u = _unmanaged
+    Z, E, target, w_m, w_c = u(Z), u(E), u(target), u(w_m), u(w_c)
+    n = w_m.shape[0]
+    S, P, r = Z.shape[0] // n, E.shape[0], E.shape[1]
+    out, Y, mu_y = np.empty(S), np.empty((n, r)), np.empty(r)
+    for s in range(S):
+        out[s], finite = _point_cost(Z, s * n, E[s % P], target[s % P], w_m, w_c, Y, mu_y)
+        if not finite:
+            return out, -(s + 1)
+    return out, 0
+
+
+@functools.cache
+def _compiled_marginal_points():
+    a1, a2, a3, _ = _inputs()
+    return nb.njit(types.Tuple((types.float64[:, ::1], types.int64))(a2, a3, a2), cache=True)(_marginal_points)
+
+
+@functools.cache
+def _compiled_point_costs():
+    a1, a2, a3, _ = _inputs()
+    return nb.njit(types.Tuple((types.float64[::1], types.int64))(a2, a3, a2, a1, a1), cache=True)(_point_costs)
+
+
+def marginal_points(mean, cov, xi):
+    """:func:`_marginal_points`, compiled (mean [S, d], cov [S, d, d], xi [n, d])."""
+    return _compiled_marginal_points()(*readable(mean, cov, xi))
+
+
+def point_costs(Z, E, target, w_m, w_c):
+    """:func:`_point_costs`, compiled (Z [S n, z] of a model function at :func:`marginal_points`'s points)."""
+    return _compiled_point_costs()(*readable(Z, E, target, w_m, w_c))
 
 
 @functools.cache

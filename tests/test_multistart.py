@@ -120,6 +120,59 @@ def test_batched_rounds_call_f_once_per_step_for_all_starts():
     assert len(calls) == 2 * task.horizon  # and none per start
 
 
+def _with_stage_features(task: i2c.Task, h) -> i2c.Task:
+    c = task.cost
+    return i2c.Task(task.dynamics, i2c.QuadraticCost(c.target, c.weight, h=h, terminal_target=c.terminal_target,
+                                                     terminal_weight=c.terminal_weight, terminal_h=c.terminal_h),
+                    task.x0, task.horizon, settings=task.settings, action_limits=task.action_limits, dt=task.dt)
+
+
+def test_batched_rounds_call_h_once_for_every_starts_expected_costs():
+    """One iteration of 4 starts on a numpy model: the forward sweep's calls of h are stacked per step, and the
+    posteriors' expected costs take one call of h on the 4 starts' smoothed points of every step."""
+    calls = []
+    task = numpy_pendulum(horizon=20)
+    h = task.cost.h
+
+    def counting(x, u):
+        calls.append(x.shape[0])
+        return h(x, u)
+
+    i2c.I2C(_with_stage_features(task, counting), starts=4).fit(iterations=1, refine=0, polish=0)
+    points = 2 * 3
+    assert calls.count(4 * points) == task.horizon  # the sweep: one call per step on the 4 starts' points
+    assert calls.count(4 * task.horizon * points) == 1  # the expected costs: one call for all steps and starts
+    assert calls.count(task.horizon * points) == 0  # none per start
+
+
+def test_a_batch_whose_expected_costs_fail_reports_each_graphs_own_error():
+    """h non-finite at the smoothed beliefs alone (its calls with a step's points are fine): the stacked call
+    of the expected costs fails, and each graph's E-step says what its own says, at its own step."""
+    from i2c_fg.estep import estep, estep_batch
+    from i2c_fg.graph import ControlGraph
+
+    task = numpy_pendulum(horizon=20)
+    h, points = task.cost.h, 2 * 3
+
+    def failing(x, u):
+        z = h(x, u)
+        if x.shape[0] >= task.horizon * points:  # the expected costs' calls: the later steps are NaN
+            z[x.shape[0] // 2:] = np.nan
+        return z
+
+    task = _with_stage_features(task, failing)
+    base = ControlGraph.from_task(task, i2c.I2C(task).prior, 0.8)
+    rng = np.random.default_rng(1)
+    graphs = [base.with_prior(i2c.LinearGaussianPolicy(base_prior.K, base_prior.k + 0.1 * rng.standard_normal(
+        base_prior.k.shape), base_prior.cov), 0.8) for base_prior in [i2c.I2C(task).prior] * 3]
+    together = estep_batch(graphs, i2c.Cubature())
+    for graph, answer in zip(graphs, together):
+        with pytest.raises(i2c.NumericalError) as alone:
+            estep(graph, i2c.Cubature())
+        assert isinstance(answer, i2c.NumericalError) and str(answer) == str(alone.value)
+        assert answer.time_step == alone.value.time_step == task.horizon // 2
+
+
 def test_ties_go_to_start_0_and_explicit_priors_are_starts_1_on():
     task = numpy_pendulum(horizon=30)
     prior = i2c.I2C(task).prior

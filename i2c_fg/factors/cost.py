@@ -19,7 +19,7 @@ import numpy as np
 from gtsam.symbol_shorthand import U, X
 
 from .. import kernels
-from ..gaussian import LinearGaussian
+from ..gaussian import LinearGaussian, NumericalError
 from ..inference import checked_moments, statistical_linearization
 from ..inference.quadrature import expected_squared_distance
 from .base import Keys, WhitenedMeasurement, affine_at, step_index
@@ -119,20 +119,38 @@ class CostFactor:
                                          self.measurement.rows)
 
     def expected_cost(self, mean: np.ndarray, cov: np.ndarray, backend) -> np.ndarray:
-        """E_q[C_t] at every step under marginals N(mean_i, cov_i) of the input: [len(steps)] (no 1/2)."""
+        """E_q[C_t] at every step under marginals N(mean_i, cov_i) of the input: [len(steps)] (no 1/2).
+        With a point-set backend, mean [B, len(steps), n] and cov [B, len(steps), n, n] give the expected
+        costs [B, len(steps)] of B graphs' marginals in the same one call of h."""
         m = self.measurement
         if self.affine is not None:
             return m.expected_cost(self.affine, mean, cov)
-        rule = backend.rule(mean.shape[1])
-        if rule is not None:  # point-set backends: every step in one batched call of h
-            E, h = m.E, self.h
+        rule = backend.rule(mean.shape[-1])
+        if rule is not None:  # point-set backends: every step's points in one call of h
+            d = mean.shape[-1]
+            M, P = mean.reshape(-1, d), cov.reshape(-1, d, d)
+            X, info = kernels.marginal_points(M, P, rule[0])
+            if info == 0:
+                Z = np.asarray(self.h(X), dtype=np.float64)
+                if Z.shape != (X.shape[0], m.E.shape[2]):
+                    raise NumericalError(f"{self.name} factor: function returned shape {list(Z.shape)} for "
+                                         f"{X.shape[0]} points, expected {[X.shape[0], m.E.shape[2]]}")
+                costs, info = kernels.point_costs(Z, m.E, m.target, rule[1], rule[2])
+                if info < 0:  # the step of the marginal (its index when they are not at the family's steps)
+                    i = (-info - 1) % m.E.shape[0]
+                    raise NumericalError(f"{self.name} factor: function returned non-finite values at the smoothed "
+                                         f"belief", time_step=int(self.steps[i]) if len(self.steps) == len(M) else i)
+                return costs.reshape(mean.shape[:-1])
+            # a marginal that is not positive definite: the points from eigen-roots
+            E, h, lead = m.E, self.h, mean.shape[:-2]  # () or (B,)
 
             def g_all(V):
-                S, n, d = V.shape
-                Z = np.asarray(h(V.reshape(S * n, d)))
-                return np.einsum("trz,tnz->tnr", E, Z.reshape(S, n, -1))
+                N, n, _ = V.shape
+                Z = np.asarray(h(V.reshape(N * n, d)))
+                return np.einsum("trz,...tnz->...tnr", E, Z.reshape(*lead, -1, n, Z.shape[-1])).reshape(N, n, -1)
 
-            return expected_squared_distance(g_all, m.target, mean, cov, *rule)
+            target = np.broadcast_to(m.target, (*lead, *m.target.shape)).reshape(-1, m.target.shape[-1])
+            return expected_squared_distance(g_all, target, M, P, *rule).reshape(mean.shape[:-1])
         lins = [self.linear_at(t, mean[i], cov[i], backend) for i, t in enumerate(self.steps)]
         return m.expected_cost(LinearGaussian(*(np.stack(parts) for parts in zip(*lins))), mean, cov)
 
