@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numba as nb
@@ -11,6 +12,7 @@ import pytest
 import i2c_fg as i2c
 from i2c_fg import kernels
 from i2c_fg.estep import _compiled_plan, _evaluate, _forward_steps, estep, forward, forward_batch
+from i2c_fg.factors.cost import CostFactor
 from i2c_fg.graph import ControlGraph
 from i2c_fg.rollout import affine_rollouts, summed_costs
 from i2c_fg.tasks import pendulum, poles
@@ -452,6 +454,66 @@ def test_point_kernels_on_either_side_of_the_blas_size_equal_numpy(n):
     Y[n // 2, 1] = np.inf  # a non-finite image of a point of weight zero is still found
     w[n // 2] = 0.0
     assert not kernels.weighted_moments(L, xi, Y, w, w)[3]
+
+
+@pytest.mark.parametrize("backend", ["cubature", "unscented"])
+def test_a_numpy_costs_expected_costs_equal_the_plain_formula_for_one_graph_and_for_several(backend):
+    """CostFactor.expected_cost of a numpy h (compiled points and moments around one call of h): equal to
+    E||y* - E h||^2 summed over the rule's points in numpy, for one graph's marginals and for B graphs'
+    stacked ([B, T, ...]: one call of h); a marginal that is not positive definite takes eigen-roots; a
+    non-finite feature names its step."""
+    rng = np.random.default_rng(3)
+    T, dx, du = 7, 2, 1
+    d = dx + du
+    weight = np.diag(rng.uniform(0.5, 2.0, 4))
+    weight[0, 1] = weight[1, 0] = 0.3  # a dense whitener
+
+    def features(x, u):
+        return np.stack([np.sin(x[:, 0]), np.cos(x[:, 0]) * x[:, 1], x[:, 1], u[:, 0]], axis=1)
+
+    cost = i2c.QuadraticCost(rng.standard_normal(4), weight, h=features)
+    family = CostFactor.stage(cost, T, dx, du)
+    inference = i2c.inference.resolve(backend)
+    xi, w_m, w_c = inference.rule(d)
+    E, target = family.measurement.E, family.measurement.target
+
+    def plain(mean, cov):
+        out = []
+        for t, (m, P) in enumerate(zip(mean, cov)):
+            X = m + xi @ np.linalg.cholesky(P).T
+            Y = family.h(X) @ E[t].T
+            mu = w_m @ Y
+            out.append((target[t] - mu) @ (target[t] - mu) + w_c @ np.sum((Y - mu) ** 2, axis=1))
+        return np.array(out)
+
+    calls = []
+    h = family.h
+    family = dataclasses.replace(family, h=lambda v: calls.append(v.shape[0]) or h(v))
+    A = rng.standard_normal((3, T, d, d))
+    mean, cov = rng.standard_normal((3, T, d)), A @ np.swapaxes(A, 2, 3) + 0.1 * np.eye(d)
+    one = family.expected_cost(mean[0], cov[0], inference)
+    np.testing.assert_allclose(one, plain(mean[0], cov[0]), rtol=ROUND_OFF, atol=0)
+    calls.clear()
+    stacked = family.expected_cost(mean, cov, inference)
+    assert calls == [3 * T * xi.shape[0]]
+    for b in range(3):
+        np.testing.assert_allclose(stacked[b], plain(mean[b], cov[b]), rtol=ROUND_OFF, atol=0)
+    flat = cov[0].copy()
+    flat[2] = np.outer(mean[0, 2], mean[0, 2])  # rank one: no Cholesky factor, an eigen-root
+    v, U = np.linalg.eigh(flat[2])
+    root = U * np.sqrt(np.clip(v, 0.0, None))
+    semi = family.expected_cost(mean[0], flat, inference)
+    X = mean[0, 2] + xi @ root.T
+    Y = h(X) @ E[2].T
+    mu = w_m @ Y
+    np.testing.assert_allclose(semi[2], (target[2] - mu) @ (target[2] - mu) + w_c @ np.sum((Y - mu) ** 2, axis=1),
+                               rtol=1e-10)
+    np.testing.assert_allclose(np.delete(semi, 2), np.delete(one, 2), rtol=ROUND_OFF, atol=0)
+    bad = dataclasses.replace(family, h=lambda v: np.where(np.arange(len(v))[:, None] >= 4 * xi.shape[0], np.nan,
+                                                           h(v)))
+    with pytest.raises(i2c.NumericalError, match="non-finite values at the smoothed belief") as error:
+        bad.expected_cost(mean[0], cov[0], inference)
+    assert error.value.time_step == 4
 
 
 def test_cost_rows_of_a_sparse_whitener_are_the_dense_product_bit_for_bit():
