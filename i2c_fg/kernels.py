@@ -1792,7 +1792,8 @@ def _expected_costs(h_at, h_T_at, on_state, dx, E, target, mean, cov, xi, w_m, w
     steps (h(x, u) of tau = [x (dx); u], or h_T(x) when ``on_state``), streamed step by step: (costs [S],
     info) with info = 1 + the first step whose cov is not positive definite (the caller takes an
     eigen-root) or -(1 + the step) whose features are not finite or of the wrong shape (0: fine). A Python
-    cost's expected values are the posterior's (:func:`i2c_fg.estep`'s batched path), not these."""
+    cost's are :meth:`~i2c_fg.factors.cost.CostFactor.expected_cost`'s: one call of h on every step's points
+    (:func:`marginal_points`), then :func:`point_costs`, the same per-step arithmetic (:func:`_point_cost`)."""
     h, h_T = _stage_at(h_at), _state_at(h_T_at)  # the model functions' addresses
     out = np.empty(mean.shape[0])
     info = _expected_costs_into(h, h_T, on_state, dx, E, target, mean, cov, xi, w_m, w_c, out)

@@ -511,9 +511,27 @@ def test_a_numpy_costs_expected_costs_equal_the_plain_formula_for_one_graph_and_
     np.testing.assert_allclose(np.delete(semi, 2), np.delete(one, 2), rtol=ROUND_OFF, atol=0)
     bad = dataclasses.replace(family, h=lambda v: np.where(np.arange(len(v))[:, None] >= 4 * xi.shape[0], np.nan,
                                                            h(v)))
-    with pytest.raises(i2c.NumericalError, match="non-finite values at the smoothed belief") as error:
+    with pytest.raises(i2c.NumericalError, match="cost factor: function returned non-finite values at the "
+                                                 "smoothed belief") as error:
         bad.expected_cost(mean[0], cov[0], inference)
     assert error.value.time_step == 4
+    with pytest.raises(i2c.NumericalError) as error:  # the eigen-root path says the same
+        bad.expected_cost(mean[0], flat, inference)
+    assert error.value.time_step == 4 and "cost factor" in str(error.value)
+    some_flat = cov.copy()
+    some_flat[1] = flat  # one graph's marginal is not positive definite: each graph on its own
+    mixed = family.expected_cost(mean, some_flat, inference)
+    for b in range(3):
+        np.testing.assert_array_equal(mixed[b], family.expected_cost(mean[b], some_flat[b], inference))
+    for wrong in ((mean[0, :-1], cov[0, :-1]), (mean[0], cov[0, :-1]), (mean[0], cov[0, :, :2])):
+        with pytest.raises(ValueError, match="expected costs need marginals"):
+            family.expected_cost(*wrong, inference)
+    terminal = CostFactor.terminal(i2c.QuadraticCost(np.zeros(4), np.eye(4), h=features, terminal_target=np.zeros(2),
+                                                     terminal_weight=np.eye(2), terminal_h=lambda x: x * np.nan),
+                                   T, dx)
+    with pytest.raises(i2c.NumericalError, match="terminal cost factor") as error:
+        terminal.expected_cost(mean[0, :1, :dx], cov[0, :1, :dx, :dx], inference)
+    assert error.value.time_step == T
 
 
 def test_cost_rows_of_a_sparse_whitener_are_the_dense_product_bit_for_bit():

@@ -145,32 +145,41 @@ def test_batched_rounds_call_h_once_for_every_starts_expected_costs():
     assert calls.count(task.horizon * points) == 0  # none per start
 
 
-def test_a_batch_whose_expected_costs_fail_reports_each_graphs_own_error():
-    """h non-finite at the smoothed beliefs alone (its calls with a step's points are fine): the stacked call
-    of the expected costs fails, and each graph's E-step says what its own says, at its own step."""
+def test_a_batch_whose_expected_costs_fail_for_one_graph_fails_that_graph_alone():
+    """h non-finite at one graph's smoothed beliefs alone (from step 13 on; the sweeps' calls are fine): the
+    stacked call of the expected costs fails, that graph's E-step says what its own says, at its own step,
+    and the others' posteriors are what they are alone."""
     from i2c_fg.estep import estep, estep_batch
     from i2c_fg.graph import ControlGraph
 
     task = numpy_pendulum(horizon=20)
     h, points = task.cost.h, 2 * 3
+    block = task.horizon * points  # one graph's rows in an expected costs' call
+    armed = {"u_0": None}  # the failing graph's smoothed u_0, by which its rows are known
 
     def failing(x, u):
         z = h(x, u)
-        if x.shape[0] >= task.horizon * points:  # the expected costs' calls: the later steps are NaN
-            z[x.shape[0] // 2:] = np.nan
+        if armed["u_0"] is not None and x.shape[0] % block == 0:  # one graph's expected costs, or stacked ones'
+            for first in range(0, x.shape[0], block):
+                if abs(u[first:first + points].mean() - armed["u_0"]) < 1e-6:
+                    z[first + 13 * points:first + block] = np.nan
         return z
 
     task = _with_stage_features(task, failing)
-    base = ControlGraph.from_task(task, i2c.I2C(task).prior, 0.8)
-    rng = np.random.default_rng(1)
-    graphs = [base.with_prior(i2c.LinearGaussianPolicy(base_prior.K, base_prior.k + 0.1 * rng.standard_normal(
-        base_prior.k.shape), base_prior.cov), 0.8) for base_prior in [i2c.I2C(task).prior] * 3]
+    prior = i2c.I2C(task).prior
+    base = ControlGraph.from_task(task, prior, 0.8)
+    graphs = [base.with_prior(i2c.LinearGaussianPolicy(prior.K, prior.k + shift, prior.cov), 0.8)
+              for shift in (0.0, 3.0, -3.0)]
+    alone = [estep(g, i2c.Cubature())[0] for g in graphs]
+    armed["u_0"] = alone[0].mean[0, -1]
     together = estep_batch(graphs, i2c.Cubature())
-    for graph, answer in zip(graphs, together):
-        with pytest.raises(i2c.NumericalError) as alone:
-            estep(graph, i2c.Cubature())
-        assert isinstance(answer, i2c.NumericalError) and str(answer) == str(alone.value)
-        assert answer.time_step == alone.value.time_step == task.horizon // 2
+    with pytest.raises(i2c.NumericalError) as error:
+        estep(graphs[0], i2c.Cubature())
+    assert isinstance(together[0], i2c.NumericalError) and str(together[0]) == str(error.value)
+    assert together[0].time_step == error.value.time_step == 13
+    for answer, own in zip(together[1:], alone[1:]):
+        np.testing.assert_array_equal(answer[0].expected_cost, own.expected_cost)
+        np.testing.assert_array_equal(answer[0].mean, own.mean)
 
 
 def test_ties_go_to_start_0_and_explicit_priors_are_starts_1_on():

@@ -123,36 +123,51 @@ class CostFactor:
         With a point-set backend, mean [B, len(steps), n] and cov [B, len(steps), n, n] give the expected
         costs [B, len(steps)] of B graphs' marginals in the same one call of h."""
         m = self.measurement
+        P, d = m.E.shape[0], mean.shape[-1]
+        if mean.ndim not in (2, 3) or mean.shape[-2] != P or cov.shape != (*mean.shape, d):
+            raise ValueError(f"{self.name} factor: expected costs need marginals mean [{P}, n] (or [B, {P}, n]) "
+                             f"and cov [..., n, n], got {list(mean.shape)} and {list(cov.shape)}")
+        rule = None if self.affine is not None else backend.rule(d)
+        if mean.ndim == 3 and rule is None:
+            raise ValueError(f"{self.name} factor: a leading batch axis needs a point-set backend")
         if self.affine is not None:
             return m.expected_cost(self.affine, mean, cov)
-        rule = backend.rule(mean.shape[-1])
         if rule is not None:  # point-set backends: every step's points in one call of h
-            d = mean.shape[-1]
-            M, P = mean.reshape(-1, d), cov.reshape(-1, d, d)
-            X, info = kernels.marginal_points(M, P, rule[0])
-            if info == 0:
-                Z = np.asarray(self.h(X), dtype=np.float64)
-                if Z.shape != (X.shape[0], m.E.shape[2]):
-                    raise NumericalError(f"{self.name} factor: function returned shape {list(Z.shape)} for "
-                                         f"{X.shape[0]} points, expected {[X.shape[0], m.E.shape[2]]}")
-                costs, info = kernels.point_costs(Z, m.E, m.target, rule[1], rule[2])
-                if info < 0:  # the step of the marginal (its index when they are not at the family's steps)
-                    i = (-info - 1) % m.E.shape[0]
-                    raise NumericalError(f"{self.name} factor: function returned non-finite values at the smoothed "
-                                         f"belief", time_step=int(self.steps[i]) if len(self.steps) == len(M) else i)
-                return costs.reshape(mean.shape[:-1])
-            # a marginal that is not positive definite: the points from eigen-roots
-            E, h, lead = m.E, self.h, mean.shape[:-2]  # () or (B,)
-
-            def g_all(V):
-                N, n, _ = V.shape
-                Z = np.asarray(h(V.reshape(N * n, d)))
-                return np.einsum("trz,...tnz->...tnr", E, Z.reshape(*lead, -1, n, Z.shape[-1])).reshape(N, n, -1)
-
-            target = np.broadcast_to(m.target, (*lead, *m.target.shape)).reshape(-1, m.target.shape[-1])
-            return expected_squared_distance(g_all, target, M, P, *rule).reshape(mean.shape[:-1])
+            M, C = mean.reshape(-1, d), cov.reshape(-1, d, d)
+            X, info = kernels.marginal_points(M, C, rule[0])
+            if info != 0:  # a marginal that is not positive definite: each graph's on its own, eigen-roots there
+                if mean.ndim == 3:
+                    return np.stack([self.expected_cost(mean[b], cov[b], backend) for b in range(len(mean))])
+                return self._eigen_expected_cost(mean, cov, rule)
+            Z = np.asarray(self.h(X), dtype=np.float64)
+            if Z.shape != (X.shape[0], m.E.shape[2]):
+                raise NumericalError(f"{self.name} factor: function returned shape {list(Z.shape)} for "
+                                     f"{X.shape[0]} points, expected {[X.shape[0], m.E.shape[2]]}")
+            costs, info = kernels.point_costs(Z, m.E, m.target, rule[1], rule[2])
+            if info < 0:
+                raise self._non_finite((-info - 1) % P)
+            return costs.reshape(mean.shape[:-1])
         lins = [self.linear_at(t, mean[i], cov[i], backend) for i, t in enumerate(self.steps)]
         return m.expected_cost(LinearGaussian(*(np.stack(parts) for parts in zip(*lins))), mean, cov)
+
+    def _eigen_expected_cost(self, mean: np.ndarray, cov: np.ndarray, rule) -> np.ndarray:
+        """:meth:`expected_cost` of one graph's marginals, some not positive definite: points from eigen-roots."""
+        E, h = self.measurement.E, self.h
+
+        def g_all(V):
+            S, n, d = V.shape
+            Z = np.asarray(h(V.reshape(S * n, d)))
+            return np.einsum("trz,tnz->tnr", E, Z.reshape(S, n, -1))
+
+        try:
+            return expected_squared_distance(g_all, self.measurement.target, mean, cov, *rule)
+        except NumericalError as error:
+            raise self._non_finite(error.time_step) from None
+
+    def _non_finite(self, i: int) -> NumericalError:
+        """The error of features that are not finite at the smoothed belief of the family's i-th step."""
+        return NumericalError(f"{self.name} factor: function returned non-finite values at the smoothed belief",
+                              time_step=int(self.steps[i]))
 
 
 #: log(2 pi), as numpy gives it.
