@@ -132,6 +132,14 @@ def print_multistart(iterations: int) -> None:
             ms = [1e3 * multistart_per_iteration(task, B, iterations, batched) for B in MULTISTART]
             cells = " | ".join(f"{m:.1f} ({m / ms[0]:.1f}x)" for m in ms)
             print(f"| {name} | {label} | {cells} |", flush=True)
+    print("the user's numpy f and h, one call on B starts' stacked points (f: the cubature points and the rollout's "
+          "row per start), us per call at B = " + " / ".join(str(B) for B in MULTISTART) + ":")
+    for name in ("pendulum", "double_cartpole"):
+        task, (f, h, _) = i2c.tasks.make(name), numpy_model(name)
+        points = 2 * (task.dim_x + task.dim_u)
+        calls = {label: [1e6 * dynamics_floor(task, B * (points + extra), g) / task.horizon for B in MULTISTART]
+                 for label, g, extra in (("f", f, 1), ("h", h, 0))}
+        print(f"  {name}: " + ", ".join(f"{g} " + " / ".join(f"{c:.1f}" for c in cs) for g, cs in calls.items()))
 
 
 def dynamics_floor(task, points: int, f, repeats: int = 5) -> float:
