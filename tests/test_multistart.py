@@ -100,26 +100,6 @@ def test_starts_are_separate_fits_from_their_priors_and_the_best_is_kept(make, b
     assert starts.time.shape == starts.active.shape and starts.active[0] == 3
 
 
-def test_batched_rounds_call_f_once_per_step_for_all_starts():
-    """One iteration of 4 starts on a numpy model: the E-steps' and the rollouts' calls of f are stacked."""
-    calls = []
-    task = numpy_pendulum(horizon=20)
-    f = task.dynamics.f
-
-    def counting(x, u):
-        calls.append(x.shape[0])
-        return f(x, u)
-
-    task = i2c.Task(i2c.FunctionDynamics(counting, 2, 1, noise_cov=task.dynamics.noise_cov), task.cost, task.x0,
-                    task.horizon, settings=task.settings, action_limits=task.action_limits, dt=task.dt)
-    calls.clear()
-    i2c.I2C(task, starts=4).fit(iterations=1, refine=0, polish=0)
-    points = 2 * 3  # cubature on tau = [x; u]
-    assert calls.count(4 * points) == task.horizon  # the E-step: one call per step on the 4 starts' points
-    assert calls.count(4) == task.horizon  # the rollout monitor: one call per step on the 4 starts' states
-    assert len(calls) == 2 * task.horizon  # and none per start
-
-
 def _with_stage_features(task: i2c.Task, h) -> i2c.Task:
     c = task.cost
     return i2c.Task(task.dynamics, i2c.QuadraticCost(c.target, c.weight, h=h, terminal_target=c.terminal_target,
@@ -127,22 +107,30 @@ def _with_stage_features(task: i2c.Task, h) -> i2c.Task:
                     task.x0, task.horizon, settings=task.settings, action_limits=task.action_limits, dt=task.dt)
 
 
-def test_batched_rounds_call_h_once_for_every_starts_expected_costs():
-    """One iteration of 4 starts on a numpy model: the forward sweep's calls of h are stacked per step, and the
-    posteriors' expected costs take one call of h on the 4 starts' smoothed points of every step."""
-    calls = []
+def test_batched_rounds_call_f_and_h_once_per_step_for_all_starts():
+    """One iteration of 4 starts on a numpy model: the E-steps' and the rollouts' calls of f and h are
+    stacked per step, and the posteriors' expected costs take one call of h on the 4 starts' smoothed points
+    of every step."""
+    calls = {"f": [], "h": []}
     task = numpy_pendulum(horizon=20)
-    h = task.cost.h
+    f, h = task.dynamics.f, task.cost.h
 
-    def counting(x, u):
-        calls.append(x.shape[0])
-        return h(x, u)
+    def counting(name, g):
+        return lambda x, u: calls[name].append(x.shape[0]) or g(x, u)
 
-    i2c.I2C(_with_stage_features(task, counting), starts=4).fit(iterations=1, refine=0, polish=0)
-    points = 2 * 3
-    assert calls.count(4 * points) == task.horizon  # the sweep: one call per step on the 4 starts' points
-    assert calls.count(4 * task.horizon * points) == 1  # the expected costs: one call for all steps and starts
-    assert calls.count(task.horizon * points) == 0  # none per start
+    task = _with_stage_features(task, counting("h", h))
+    task = i2c.Task(i2c.FunctionDynamics(counting("f", f), 2, 1, noise_cov=task.dynamics.noise_cov), task.cost,
+                    task.x0, task.horizon, settings=task.settings, action_limits=task.action_limits, dt=task.dt)
+    for made in calls.values():  # (the task's own checks of its functions)
+        made.clear()
+    i2c.I2C(task, starts=4).fit(iterations=1, refine=0, polish=0)
+    points, T = 2 * 3, task.horizon  # cubature on tau = [x; u]
+    assert calls["f"].count(4 * points) == T  # the E-step: one call per step on the 4 starts' points
+    assert calls["f"].count(4) == T  # the rollout monitor: one call per step on the 4 starts' states
+    assert len(calls["f"]) == 2 * T  # and none per start
+    assert calls["h"].count(4 * points) == T  # the sweep's
+    assert calls["h"].count(4 * T * points) == 1  # the expected costs: one call for all steps and starts
+    assert calls["h"].count(T * points) == 0  # none per start
 
 
 def test_a_batch_whose_expected_costs_fail_for_one_graph_fails_that_graph_alone():
