@@ -1030,9 +1030,9 @@ def _stacked_expected_costs(graphs, backend, fwds) -> dict[int, list]:
     the sweeps that ran their backward passes and share their families with another. A family that would
     stream stays one call per sweep; when a stacked call fails (a sweep's non-finite costs) the group is left
     to :func:`_posterior`, whose own calls say which sweep and step."""
-    groups: dict[tuple, list] = {}
     if backend is None:
         return {}
+    groups: dict[tuple, list] = {}
     for j, (graph, fwd) in enumerate(zip(graphs, fwds)):
         smoothed = getattr(fwd, "_smoothed", None)
         if smoothed is not None:
